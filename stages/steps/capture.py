@@ -1,0 +1,71 @@
+"""From photographs to a scene: HDR merge, camera and geometry reconstruction (issue 6)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from pipeline.stage import StageContext, StageParams, stage
+
+
+class HdrMergeParams(StageParams):
+    method: Literal["debevec", "robertson"] = Field("debevec", description="camera response fit")
+    align: bool = Field(True, description="align hand-held brackets (median threshold bitmaps)")
+    samples: int = Field(70, ge=10, le=10000, description="pixels sampled for the response fit")
+    smoothness: float = Field(10.0, gt=0, description="Debevec-Malik smoothness weight (lambda)")
+
+
+@stage(
+    name="hdr_merge",
+    version="1",
+    inputs={"brackets": "photos.brackets", "views": "scene.views"},
+    outputs=("hdr", "camera_response"),
+    params=HdrMergeParams,
+    libraries=("opencv-contrib-python-headless", "OpenImageIO", "numpy"),
+)
+def hdr_merge(ctx: StageContext) -> None:
+    """Merge each view's exposure brackets into linear radiance (Debevec-Malik)."""
+    raise NotImplementedError("HDR merge stage body (issue 6)")
+
+
+class ReconstructCamerasParams(StageParams):
+    max_image_size: int = Field(
+        1600, ge=200, description="COLMAP feature extraction image size, px"
+    )
+    matcher: Literal["exhaustive", "sequential"] = Field(
+        "exhaustive", description="feature matching"
+    )
+
+
+@stage(
+    name="reconstruct_cameras",
+    version="1",
+    inputs={"hdr": "hdr", "views": "scene.views", "scale": "scale"},
+    optional_inputs={"extra_photos": "photos.reconstruction"},
+    outputs=("cameras",),
+    params=ReconstructCamerasParams,
+    libraries=("pycolmap", "opencv-contrib-python-headless", "numpy"),
+    exports={"cameras/": "cameras/"},
+)
+def reconstruct_cameras(ctx: StageContext) -> None:
+    """Cameras by COLMAP (pycolmap) from the photos; metric scale from markers or a distance."""
+    raise NotImplementedError("camera reconstruction (issue 6)")
+
+
+class ReconstructGeometryParams(StageParams):
+    plane_distance_m: float = Field(0.02, gt=0, description="RANSAC plane inlier distance, metres")
+    min_plane_points: int = Field(200, ge=10, description="smallest plane kept, points")
+
+
+@stage(
+    name="reconstruct_geometry",
+    version="1",
+    inputs={"cameras": "cameras", "hdr": "hdr", "views": "scene.views"},
+    outputs=("geometry.source",),
+    params=ReconstructGeometryParams,
+    libraries=("pycolmap", "open3d", "pymeshlab", "numpy"),
+)
+def reconstruct_geometry(ctx: StageContext) -> None:
+    """Planar polygons (Open3D RANSAC) and meshes from the reconstruction, with named polygons."""
+    raise NotImplementedError("geometry reconstruction (issue 6)")

@@ -1,0 +1,60 @@
+"""Reconstruction of the light: its position from shadows, then inverse radiosity to a
+goniometric and every polygon's reflectance (issue 4; paper sections 2.2-2.4)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from pipeline.stage import StageContext, StageParams, stage
+
+
+class LightPositionParams(StageParams):
+    loss: Literal["huber", "cauchy", "linear"] = Field("huber", description="robust loss")
+    annotation_noise_px: float = Field(0.5, gt=0, description="expected annotation noise, pixels")
+
+
+@stage(
+    name="light_position",
+    version="1",
+    inputs={"annotations": "light.annotations", "cameras": "cameras", "geometry": "geometry"},
+    outputs=("light.position",),
+    params=LightPositionParams,
+    libraries=("embreex", "numpy", "scipy"),
+)
+def light_position(ctx: StageContext) -> None:
+    """Least-squares point nearest all shadow lines and planes, with its covariance."""
+    raise NotImplementedError("light position stage body (issue 4)")
+
+
+class InverseRadiosityParams(StageParams):
+    joint_refinement: bool = Field(True, description="refine intensities and reflectances jointly")
+    max_reflectance: float = Field(
+        0.98, gt=0, lt=1, description="recovered reflectances clamp here"
+    )
+
+
+@stage(
+    name="inverse_radiosity",
+    version="1",
+    inputs={
+        "patches": "patches",
+        "patch_radiosity": "patch_radiosity",
+        "form_factors": "form_factors",
+        "light_position": "light.position",
+        "known": "known_reflectance",
+        "geometry": "geometry",
+    },
+    outputs=("light", "materials"),
+    params=InverseRadiosityParams,
+    libraries=("embreex", "numpy", "scipy"),
+    exports={
+        "light/light.json": "light.json",
+        "light/light.ies": "light.ies",
+        "materials/materials.json": "materials.json",
+    },
+)
+def inverse_radiosity(ctx: StageContext) -> None:
+    """The goniometric and every polygon's reflectance from one known reflectance (EQ1/EQ2)."""
+    raise NotImplementedError("inverse radiosity (issue 4)")

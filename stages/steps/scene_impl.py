@@ -1,0 +1,51 @@
+"""Bodies of the geometry and patch stages (kept apart so declaring the DAG imports no mesh
+library)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pipeline.stage import StageContext, StageFailure
+
+
+def single_file(tree: Path, what: str) -> Path:
+    """The one data file of a one-file artifact tree."""
+    files = [p for p in tree.iterdir() if p.is_file() and not p.name.startswith(".")]
+    if len(files) != 1:
+        raise StageFailure(f"{what}: expected one file, found {sorted(p.name for p in files)}")
+    return files[0]
+
+
+def load_geometry(tree: Path):
+    """The scene's PolygonMesh from a ``geometry`` artifact."""
+    from stages.mesh_io import load_polygon_mesh
+
+    return load_polygon_mesh(tree / "geometry.ply")
+
+
+def run_geometry(ctx: StageContext) -> None:
+    from stages.mesh_io import MeshFormatError, load_polygon_mesh, write_polygon_ply
+
+    source = single_file(ctx.input("source"), "geometry.source")
+    try:
+        mesh = load_polygon_mesh(source, max_faces=ctx.params.max_faces)
+    except MeshFormatError as exc:
+        raise StageFailure(f"geometry: {exc}") from None
+    out = ctx.output("geometry")
+    write_polygon_ply(mesh, out / "geometry.ply")
+    (out / "polygons.json").write_text(json.dumps({"polygons": list(mesh.polygon_names)}, indent=1))
+    ctx.figures.update(
+        vertices=int(len(mesh.vertices)),
+        triangles=int(len(mesh.faces)),
+        polygons=len(mesh.polygon_names),
+    )
+
+
+def run_patches(ctx: StageContext) -> None:
+    from stages.patches import make_patches, save_patches
+
+    mesh = load_geometry(ctx.input("geometry"))
+    patches = make_patches(mesh, ctx.params.target_size_m)
+    save_patches(patches, ctx.output("patches"))
+    ctx.figures.update(patches=int(len(patches.areas)), area_m2=float(patches.areas.sum()))
