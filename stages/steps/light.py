@@ -17,7 +17,7 @@ class LightPositionParams(StageParams):
 
 @stage(
     name="light_position",
-    version="1",
+    version="2",  # candidates behind the occluder
     inputs={"annotations": "light.annotations", "cameras": "cameras", "geometry": "geometry"},
     outputs=("light.position",),
     params=LightPositionParams,
@@ -25,7 +25,9 @@ class LightPositionParams(StageParams):
 )
 def light_position(ctx: StageContext) -> None:
     """Least-squares point nearest all shadow lines and planes, with its covariance."""
-    raise NotImplementedError("light position stage body (issue 4)")
+    from stages.steps.light_position_impl import run_light_position
+
+    run_light_position(ctx)
 
 
 class InverseRadiosityParams(StageParams):

@@ -1,0 +1,213 @@
+"""Body of the ``light_position`` stage: annotated shadow pixels -> 3D shadow lines and
+planes -> the least-squares light position (paper section 2.4, ``stages/light_fit.py``).
+
+A shadow pixel becomes a 3D point where its camera ray meets the geometry. When that first
+hit lies on the occluder itself (the polygons connected to the occluding vertex or edge), the
+shadow corner may be hidden behind its occluder, so the first hit beyond the occluder is a
+second candidate. Every combination of candidates is fitted and the one with the fewest
+outliers, then the smallest residual, wins (first hits win ties); the figures count the
+shadow points taken from behind an occluder.
+
+The noise of a shadow point is ``annotation_noise_px × distance / focal / cos(incidence)``
+metres: the along-view spread on a tilted surface, an upper bound of the isotropic one.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from pipeline.stage import StageContext, StageFailure
+from stages.steps.scene_impl import load_geometry
+
+MAX_SKIPS = 3
+POINT_TOLERANCE_M = 1e-4
+MIN_COS = 0.1
+
+
+class _Scene:
+    """The geometry with Embree, the cameras, and the polygons around each mesh vertex."""
+
+    def __init__(self, mesh, cameras) -> None:
+        from stages.raycast import RayCaster
+
+        self.mesh = mesh
+        self.cameras = cameras
+        self.caster = RayCaster(mesh.vertices, mesh.faces)
+        self.normals = np.asarray(self.caster.face_normals, dtype=np.float64)
+
+    def camera(self, view: str, where: str):
+        if view not in self.cameras:
+            raise StageFailure(f"{where}: view {view!r} is not in the camera model")
+        return self.cameras[view]
+
+    def polygons_at(self, point: np.ndarray) -> set[int]:
+        """Polygons having a triangle corner at ``point`` (within 0.1 mm)."""
+        near = np.linalg.norm(self.mesh.vertices - point, axis=1) < POINT_TOLERANCE_M
+        faces = np.flatnonzero(near[self.mesh.faces].any(axis=1))
+        return {int(p) for p in self.mesh.face_polygon[faces]}
+
+    def occluder(self, points: list[np.ndarray]) -> set[int]:
+        """The polygons connected (by shared corner positions) to those at ``points``."""
+        component: set[int] = set().union(*(self.polygons_at(p) for p in points))
+        frontier = set(component)
+        while frontier:
+            corners = self.mesh.vertices[
+                self.mesh.faces[np.isin(self.mesh.face_polygon, list(frontier))]
+            ].reshape(-1, 3)
+            found: set[int] = set()
+            for corner in np.unique(np.round(corners, 5), axis=0):
+                found |= self.polygons_at(corner)
+            frontier = found - component
+            component |= frontier
+        return component
+
+    def surface_point(
+        self, view: str, pixel, where: str, exclude: set[int] = frozenset()
+    ) -> tuple[np.ndarray, float, int]:
+        """The first surface point of a pixel's ray not on an excluded polygon, its 1-sigma
+        noise per pixel (metres), and how many hits were skipped."""
+        cam = self.camera(view, where)
+        u, v = float(pixel[0]), float(pixel[1])
+        if not (0 <= u <= cam.width and 0 <= v <= cam.height):
+            raise StageFailure(
+                f"{where}: pixel ({u}, {v}) is outside {view} ({cam.width}x{cam.height})"
+            )
+        origin, direction = cam.pixel_rays(np.array([[u, v]]))
+        tnear, skipped = 0.0, 0
+        while True:
+            hits = self.caster.intersect(origin, direction, tnear=tnear)
+            if not np.isfinite(hits.t[0]):
+                raise StageFailure(
+                    f"{where}: the ray of pixel ({u}, {v}) in {view} hits no surface"
+                )
+            face = int(hits.prim_id[0])
+            t = float(hits.t[0])
+            if int(self.mesh.face_polygon[face]) not in exclude or skipped >= MAX_SKIPS:
+                break
+            skipped += 1
+            tnear = t + 1e-4
+        point = origin[0] + t * direction[0]
+        cos = abs(float(self.normals[face] @ direction[0]))
+        sigma_per_px = t / cam.focal_px() / max(cos, MIN_COS)
+        return point, sigma_per_px, skipped
+
+    def point(self, spec, where: str) -> np.ndarray:
+        """A POINT of the bundle: [x, y, z] world metres, or {view, pixel}."""
+        if isinstance(spec, dict):
+            return self.surface_point(spec["view"], spec["pixel"], where)[0]
+        return np.asarray(spec, dtype=np.float64)
+
+
+def _candidates(scene: _Scene, view: str, pixels, where: str, occluder: set[int]):
+    """[(points (k,3), sigma_per_px, behind_occluder)]: the first hits, and the first hits
+    beyond the occluder where they differ."""
+    first = [scene.surface_point(view, px, where) for px in pixels]
+    beyond = [scene.surface_point(view, px, where, occluder) for px in pixels]
+    options = [(np.array([f[0] for f in first]), max(f[1] for f in first), False)]
+    if any(b[2] for b in beyond):
+        options.append((np.array([b[0] for b in beyond]), max(b[1] for b in beyond), True))
+    return options
+
+
+def constraint_candidates(annotations: dict, scene: _Scene, noise_px: float):
+    """Per constraint (lines first, then planes) its candidate ShadowLine/ShadowPlane objects,
+    each with a flag: True where the shadow point lies behind the occluder."""
+    from stages.light_fit import ShadowLine, ShadowPlane
+
+    line_options, plane_options = [], []
+    for i, entry in enumerate(annotations.get("shadow_lines", [])):
+        where = f"light.shadow_lines[{i}]"
+        vertex = scene.point(entry["vertex"], f"{where}.vertex")
+        options = _candidates(
+            scene, entry["view"], [entry["shadow_pixel"]], where, scene.occluder([vertex])
+        )
+        line_options.append(
+            [
+                (ShadowLine(shadow_point=pts[0], vertex=vertex, sigma_m=noise_px * sigma), behind)
+                for pts, sigma, behind in options
+            ]
+        )
+    for i, entry in enumerate(annotations.get("shadow_planes", [])):
+        where = f"light.shadow_planes[{i}]"
+        edge = np.array([scene.point(p, f"{where}.edge[{k}]") for k, p in enumerate(entry["edge"])])
+        options = _candidates(
+            scene, entry["view"], entry["shadow_pixels"], where, scene.occluder(list(edge))
+        )
+        plane_options.append(
+            [
+                (ShadowPlane(edge=edge, shadow_points=pts, sigma_m=noise_px * sigma), behind)
+                for pts, sigma, behind in options
+            ]
+        )
+    return line_options, plane_options
+
+
+MAX_COMBINATIONS = 1024
+
+
+def fit_best_combination(line_options, plane_options, loss: str):
+    """The fit over the candidate combination with the fewest outliers, then the least
+    residual; returns (fit, points taken from behind an occluder, combinations tried)."""
+    import itertools
+
+    from stages.light_fit import LightFitError, fit_light_position
+
+    options = line_options + plane_options
+    n_lines = len(line_options)
+    choices = [range(len(o)) for o in options]
+    combos = list(itertools.islice(itertools.product(*choices), MAX_COMBINATIONS))
+    best, best_score, error = None, None, None
+    for combo in combos:
+        picked = [options[k][c] for k, c in enumerate(combo)]
+        try:
+            fit = fit_light_position(
+                [p[0] for p in picked[:n_lines]],
+                [p[0] for p in picked[n_lines:]],
+                loss=loss,
+                rng=np.random.default_rng(0),
+            )
+        except LightFitError as exc:
+            error = error or exc
+            continue
+        behind = sum(p[1] for p in picked)
+        score = (int((~fit.inlier).sum()), round(fit.rms_distance_m, 6), behind)
+        if best_score is None or score < best_score:
+            best, best_score = (fit, behind), score
+    if best is None:
+        raise error
+    return best[0], best[1], len(combos)
+
+
+def run_light_position(ctx: StageContext) -> None:
+    from stages.cameras import load_cameras
+    from stages.light_fit import LightFitError
+
+    annotations = json.loads((ctx.input("annotations") / "light_annotations.json").read_text())
+    scene = _Scene(load_geometry(ctx.input("geometry")), load_cameras(ctx.input("cameras")))
+    line_options, plane_options = constraint_candidates(
+        annotations, scene, ctx.params.annotation_noise_px
+    )
+    try:
+        fit, behind, tried = fit_best_combination(line_options, plane_options, ctx.params.loss)
+    except LightFitError as exc:
+        raise StageFailure(f"light: {exc}") from None
+    result = {
+        "position": [float(x) for x in fit.position],
+        "extent": annotations.get("extent"),
+        "fit": fit.to_json(),
+        "source": "fit",
+    }
+    out = ctx.output("light.position") / "light_position.json"
+    out.write_text(json.dumps(result, indent=1))
+    ctx.figures.update(
+        rms_distance_m=fit.rms_distance_m,
+        condition_number=fit.condition_number,
+        std_m=[float(s) for s in fit.std_m],
+        lines=fit.lines,
+        planes=fit.planes,
+        constraints_behind_occluder=int(behind),
+        combinations_tried=tried,
+        outliers=int((~fit.inlier).sum()),
+    )
