@@ -1,0 +1,533 @@
+"""Ray casting against triangle meshes with Embree (through ``embreex``).
+
+Every visibility question of the pipeline goes through this module: form factors and shadow
+rays of the radiosity solution, the view renderer, and picking a surface point from a pixel
+(Grosch, Müller, Kresse 2003, "Inverse lighting for photorealistic object insertion"; the
+paper's form factors and shadow tests are ray casts). The rest of the project never imports
+``embreex``; it calls :class:`RayCaster`, :class:`CompositeCaster` and :func:`offset_origins`.
+
+Conventions
+-----------
+========================  ============================================================
+ray directions            any non-zero length in the input; normalised here
+``Hits.t``                float32 metres along the *unit* direction; ``inf`` on a miss
+``Hits.prim_id``          int64 index into the faces given; ``-1`` on a miss
+``Hits.u``, ``Hits.v``    float32 barycentrics, hit = (1-u-v) v0 + u v1 + v v2 (Embree)
+``Hits.geom_id``          int64: 0 the scene, 1+k inserted object k; ``-1`` on a miss
+``tnear``, ``tfar``       metres, scalar or (N,); a hit counts if tnear <= t <= tfar
+geometry                  float32 inside Embree (robust, watertight traversal)
+back faces                hit like front faces (no culling)
+========================  ============================================================
+
+``embreex`` releases the GIL while it traverses, so batches of at least
+:data:`PARALLEL_MIN_RAYS` rays are split into chunks cast on a thread pool of
+``os.cpu_count()`` threads. ``embreex``'s ``scene.run`` has no ``tnear``: a ray with
+``tnear > 0`` is cast from ``origin + tnear * direction`` and its distance shifted back.
+
+Objects inserted into the scene are cast in their own frame (:class:`ObjectInstance`, BVH
+built once in object coordinates): an affine map keeps the ray parameter ``t``, so each
+object is queried with ``tfar`` = the nearest hit so far and the nearest hit wins.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from embreex import mesh_construction, rtcore_scene
+
+logger = logging.getLogger(__name__)
+
+PARALLEL_MIN_RAYS = 256
+"""Batches of at least this many rays are split over the thread pool."""
+
+CHUNKS_PER_THREAD = 4
+"""Chunks per pool thread for a parallel batch (load balance between cores)."""
+
+_pool: ThreadPoolExecutor | None = None
+_pool_lock = threading.Lock()
+
+
+class RayCastError(ValueError):
+    """Degenerate geometry or rays given to a ray caster (message says what and where)."""
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Closest hits of N rays.
+
+    Attributes
+    ----------
+    t : float32 array (N,)
+        Metres along the unit ray direction; ``np.inf`` on a miss.
+    prim_id : int64 array (N,)
+        Triangle index into the faces of geometry ``geom_id``; ``-1`` on a miss.
+    u, v : float32 arrays (N,)
+        Barycentrics of the hit: point = (1-u-v) v0 + u v1 + v v2; 0 on a miss.
+    geom_id : int64 array (N,)
+        Which geometry was hit: 0 the scene, 1+k object k of a :class:`CompositeCaster`;
+        ``-1`` on a miss.
+    """
+
+    t: np.ndarray
+    prim_id: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    geom_id: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if self.geom_id is None:
+            object.__setattr__(self, "geom_id", np.where(self.prim_id >= 0, 0, -1))
+
+    @property
+    def hit(self) -> np.ndarray:
+        """bool array (N,): True where the ray hit something."""
+        return self.prim_id >= 0
+
+    def points(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Hit points, float64 (N, 3) metres in the rays' frame; NaN rows on a miss."""
+        origins, unit, _, _ = validate_rays(origins, directions)
+        t = np.where(self.hit, self.t.astype(np.float64), np.nan)
+        return origins + t[:, None] * unit
+
+
+def _thread_pool() -> ThreadPoolExecutor:
+    """The shared pool of ``os.cpu_count()`` threads (created on first use)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(
+                max_workers=os.cpu_count() or 1, thread_name_prefix="raycast"
+            )
+        return _pool
+
+
+def _parallel_chunks(job: Callable[[slice], None], n: int) -> None:
+    """Run ``job(slice)`` over chunks of ``range(n)``, on the pool for big batches.
+
+    Each job does its own conversion, casting and post-processing (NumPy and embreex both
+    release the GIL), so both cores work on every step, not only on the traversal.
+    Exceptions raised by a job propagate to the caller.
+    """
+    threads = os.cpu_count() or 1
+    if n < PARALLEL_MIN_RAYS or threads == 1:
+        job(slice(0, n))
+        return
+    step = max(PARALLEL_MIN_RAYS // 2, -(-n // (threads * CHUNKS_PER_THREAD)))
+    for _ in _thread_pool().map(job, [slice(i, i + step) for i in range(0, n, step)]):
+        pass
+
+
+def _bound(name: str, value: float | np.ndarray, n: int) -> np.ndarray:
+    """A ray bound as float64, shape () or (N,), rejecting NaN and wrong shapes."""
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim != 0 and arr.shape != (n,):
+        raise RayCastError(f"{name} must be a scalar or shape ({n},), got shape {arr.shape}")
+    nan = np.isnan(arr)
+    if nan.any():
+        raise RayCastError(f"{name} has NaN at ray {int(np.flatnonzero(nan.ravel())[0])}")
+    return arr
+
+
+def _check_batch(
+    origins: np.ndarray,
+    directions: np.ndarray,
+    tnear: float | np.ndarray,
+    tfar: float | np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Shapes and bounds of a ray batch (cheap checks; values are checked per chunk)."""
+    o = np.asarray(origins)
+    d = np.asarray(directions)
+    if o.ndim != 2 or o.shape[1] != 3:
+        raise RayCastError(f"origins must have shape (N, 3), got {o.shape}")
+    if d.shape != o.shape:
+        raise RayCastError(f"directions must have the origins' shape {o.shape}, got {d.shape}")
+    if not (np.issubdtype(o.dtype, np.number) and np.issubdtype(d.dtype, np.number)):
+        raise RayCastError(f"origins and directions must be numeric, got {o.dtype}, {d.dtype}")
+    n = o.shape[0]
+    tn = _bound("tnear", tnear, n)
+    tf = _bound("tfar", tfar, n)
+    bad = ~np.isfinite(tn) | (tn < 0)
+    if bad.any():
+        first = int(np.flatnonzero(bad.ravel())[0])
+        raise RayCastError(f"tnear must be finite and >= 0, got {tn.ravel()[first]} at ray {first}")
+    return o, d, tn, tf
+
+
+def _first_bad(what: str, bad: np.ndarray, offset: int) -> RayCastError:
+    return RayCastError(f"{int(bad.sum())} {what} (first: ray {offset + int(np.argmax(bad))})")
+
+
+def _unit_chunk(
+    origins: np.ndarray, directions: np.ndarray, sl: slice
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float64 origins and unit directions of one chunk; raises on bad rays (global index)."""
+    o = np.asarray(origins[sl], dtype=np.float64)
+    d = np.asarray(directions[sl], dtype=np.float64)
+    offset = sl.start or 0
+    if not np.isfinite(o.sum()):
+        raise _first_bad("origins are not finite", ~np.isfinite(o).all(axis=1), offset)
+    length = np.sqrt(np.einsum("ij,ij->i", d, d))
+    if not np.isfinite(length).all():
+        raise _first_bad("directions are not finite", ~np.isfinite(d).all(axis=1), offset)
+    if (length <= 1e-30).any():
+        raise _first_bad("directions have zero length", length <= 1e-30, offset)
+    return o, d / length[:, None]
+
+
+def _at(bound: np.ndarray, sl: slice) -> np.ndarray:
+    """The chunk of a bound that may be a scalar."""
+    return bound[sl] if bound.ndim else bound
+
+
+def validate_rays(
+    origins: np.ndarray,
+    directions: np.ndarray,
+    tnear: float | np.ndarray = 0.0,
+    tfar: float | np.ndarray = np.inf,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Check a ray batch and normalise its directions.
+
+    Parameters
+    ----------
+    origins, directions : float arrays (N, 3), metres / any non-zero length
+    tnear, tfar : scalar or float array (N,), metres; ``tnear >= 0``, finite
+
+    Returns
+    -------
+    origins (N, 3) float64, unit directions (N, 3) float64, tnear (N,), tfar (N,) float64.
+
+    Raises
+    ------
+    RayCastError
+        Wrong shapes, non-finite origins or directions, zero-length directions, NaN or
+        negative ``tnear``.
+    """
+    o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
+    n = o.shape[0]
+    o, unit = _unit_chunk(o, d, slice(0, n))
+    return o, unit, np.broadcast_to(tn, (n,)).copy(), np.broadcast_to(tf, (n,)).copy()
+
+
+def _validate_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices float64 (V, 3) and faces int64 (F, 3), checked; raises :class:`RayCastError`."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise RayCastError(f"vertices must have shape (V, 3), got {v.shape}")
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise RayCastError(f"faces must have shape (F, 3), got {f.shape}")
+    if f.shape[0] == 0:
+        raise RayCastError("the mesh has no faces: nothing to cast rays against")
+    if not np.issubdtype(f.dtype, np.integer):
+        raise RayCastError(f"faces must be integer vertex indices, got dtype {f.dtype}")
+    f = f.astype(np.int64)
+    if f.min() < 0 or f.max() >= v.shape[0]:
+        raise RayCastError(
+            f"face indices must lie in [0, {v.shape[0]}), got [{f.min()}, {f.max()}]"
+        )
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        raise RayCastError(
+            f"{int(bad.sum())} vertices are not finite (first: vertex {np.argmax(bad)})"
+        )
+    return v, f
+
+
+def face_normals_of(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit normals (F, 3) float64 of (v1 - v0) x (v2 - v0) (Embree's Ng); 0 for zero area."""
+    tri = vertices[faces]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+class RayCaster:
+    """Embree BVH over a triangle mesh (float32 internally).
+
+    Parameters
+    ----------
+    vertices : float array (V, 3), metres
+    faces : int array (F, 3), indices into ``vertices``; ``F >= 1``
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self.vertices, self.faces = _validate_mesh(vertices, faces)
+        self.face_normals = face_normals_of(self.vertices, self.faces)
+        self._scene = rtcore_scene.EmbreeScene(robust=True)
+        # Keep the mesh object alive as long as the scene that references it.
+        self._mesh = mesh_construction.TriangleMesh(
+            self._scene,
+            np.ascontiguousarray(self.vertices, dtype=np.float32),
+            np.ascontiguousarray(self.faces, dtype=np.int32),
+        )
+        # Commit the BVH now: embreex commits lazily inside run(), which must not race.
+        probe = np.zeros((1, 3), np.float32)
+        self._scene.run(probe, probe + np.float32(1.0), dists=np.zeros(1, np.float32))
+
+    def __repr__(self) -> str:
+        return f"RayCaster({len(self.vertices)} vertices, {len(self.faces)} faces)"
+
+    def _cast_chunk(
+        self,
+        o: np.ndarray,
+        d: np.ndarray,
+        tnear: np.ndarray,
+        tfar: np.ndarray,
+        query: Literal["INTERSECT", "OCCLUDED"],
+    ) -> tuple[np.ndarray, ...]:
+        """Cast one chunk serially.
+
+        ``o``, ``d`` (n, 3) float64 in this caster's frame, ``d`` of any non-zero length;
+        ``tnear``, ``tfar`` scalar or (n,) in units of ``d``'s length. Returns
+        ``(t float32, prim_id int64, u float32, v float32)`` for ``INTERSECT`` (t = inf,
+        prim_id = -1, u = v = 0 on a miss) or ``(blocked bool,)`` for ``OCCLUDED``.
+        """
+        n = o.shape[0]
+        tfar = np.broadcast_to(tfar, (n,))
+        # embreex has no tnear: start the ray at tnear and shift its distance back
+        if np.any(tnear > 0):
+            o = o + np.broadcast_to(tnear, (n,))[:, None] * d
+            tfar = tfar - tnear
+        # A ray with tfar < tnear is empty: cast it with tfar 0 and discard what it finds.
+        empty = tfar < 0
+        # embreex writes the hit distances into `dists`: give it an array of its own.
+        dists = np.where(empty, 0.0, tfar).astype(np.float32)
+        o32 = np.ascontiguousarray(o, dtype=np.float32)
+        d32 = np.ascontiguousarray(d, dtype=np.float32)
+        if query == "OCCLUDED":
+            out = self._scene.run(o32, d32, dists=dists, query="OCCLUDED")
+            return ((out == 0) & ~empty,)
+        out = self._scene.run(o32, d32, dists=dists, output=1)
+        prim = out["primID"].astype(np.int64)
+        prim[empty] = -1
+        miss = prim < 0
+        t = out["tfar"]
+        if np.any(tnear > 0):
+            t = t + np.asarray(tnear, dtype=np.float32)
+        t = np.where(miss, np.float32(np.inf), t)
+        u = np.where(miss, np.float32(0.0), out["u"])
+        v = np.where(miss, np.float32(0.0), out["v"])
+        return t, prim, u, v
+
+    def intersect(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tnear: float | np.ndarray = 0.0,
+        tfar: float | np.ndarray = np.inf,
+    ) -> Hits:
+        """Closest hit of each ray.
+
+        Parameters
+        ----------
+        origins, directions : float arrays (N, 3); metres / any non-zero length
+        tnear, tfar : scalar or (N,) metres along the unit direction
+
+        Returns
+        -------
+        Hits with ``t`` in metres along the unit direction.
+
+        Raises
+        ------
+        RayCastError
+            Wrong shapes, non-finite or zero-length rays, NaN bounds, negative tnear.
+        """
+        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
+        hits = _empty_hits(o.shape[0])
+
+        def job(sl: slice) -> None:
+            o_c, d_c = _unit_chunk(o, d, sl)
+            t, prim, u, v = self._cast_chunk(o_c, d_c, _at(tn, sl), _at(tf, sl), "INTERSECT")
+            hits.t[sl], hits.prim_id[sl], hits.u[sl], hits.v[sl] = t, prim, u, v
+
+        _parallel_chunks(job, o.shape[0])
+        hits.geom_id[:] = np.where(hits.prim_id >= 0, 0, -1)
+        return hits
+
+    def occluded(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tnear: float | np.ndarray = 0.0,
+        tfar: float | np.ndarray = np.inf,
+    ) -> np.ndarray:
+        """bool (N,): True where something lies on the ray within ``[tnear, tfar]`` metres."""
+        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
+        blocked = np.zeros(o.shape[0], dtype=bool)
+
+        def job(sl: slice) -> None:
+            o_c, d_c = _unit_chunk(o, d, sl)
+            blocked[sl] = self._cast_chunk(o_c, d_c, _at(tn, sl), _at(tf, sl), "OCCLUDED")[0]
+
+        _parallel_chunks(job, o.shape[0])
+        return blocked
+
+
+def _empty_hits(n: int) -> Hits:
+    """Hits of n rays, all misses, to be filled chunk by chunk."""
+    return Hits(
+        t=np.full(n, np.inf, dtype=np.float32),
+        prim_id=np.full(n, -1, dtype=np.int64),
+        u=np.zeros(n, dtype=np.float32),
+        v=np.zeros(n, dtype=np.float32),
+        geom_id=np.full(n, -1, dtype=np.int64),
+    )
+
+
+@dataclass(frozen=True)
+class ObjectInstance:
+    """A mesh placed in the world: its BVH built once in object coordinates.
+
+    Attributes
+    ----------
+    caster : RayCaster
+        Built over the object's mesh in object coordinates.
+    world_from_object : float array (4, 4)
+        Affine object-to-world transform (last row 0 0 0 1, invertible; scaling allowed).
+    """
+
+    caster: RayCaster
+    world_from_object: np.ndarray
+    object_from_world: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        m = np.asarray(self.world_from_object, dtype=np.float64)
+        if m.shape != (4, 4) or not np.isfinite(m).all():
+            raise RayCastError(f"world_from_object must be a finite 4x4 matrix, got {m.shape}")
+        if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0]):
+            raise RayCastError(f"world_from_object must be affine (last row 0 0 0 1), got {m[3]}")
+        cond = np.linalg.cond(m[:3, :3])
+        if not np.isfinite(cond) or cond > 1e8:
+            raise RayCastError(f"world_from_object is singular (condition number {cond:.3g})")
+        object.__setattr__(self, "world_from_object", m)
+        object.__setattr__(self, "object_from_world", np.linalg.inv(m))
+
+
+class CompositeCaster:
+    """A static scene plus inserted objects, none of their BVHs rebuilt per request.
+
+    Rays are mapped into each object's frame; the affine map keeps the ray parameter, so
+    ``t`` stays metres along the world unit direction and the nearest hit wins (the scene
+    on an exact tie). ``Hits.geom_id`` is 0 for the scene and 1+k for ``objects[k]``.
+    """
+
+    def __init__(self, scene: RayCaster, objects: list[ObjectInstance]) -> None:
+        self.scene = scene
+        self.objects = list(objects)
+
+    def __repr__(self) -> str:
+        return f"CompositeCaster({self.scene!r}, {len(self.objects)} objects)"
+
+    def _object_rays(self, k: int, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
+        """World rays in object k's frame (directions not renormalised: t is kept)."""
+        m = self.objects[k].object_from_world
+        return o @ m[:3, :3].T + m[:3, 3], d @ m[:3, :3].T
+
+    def intersect(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tnear: float | np.ndarray = 0.0,
+        tfar: float | np.ndarray = np.inf,
+    ) -> Hits:
+        """Closest hit over the scene and every object; see :meth:`RayCaster.intersect`."""
+        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
+        hits = _empty_hits(o.shape[0])
+
+        def job(sl: slice) -> None:
+            o_c, d_c = _unit_chunk(o, d, sl)
+            tn_c, tf_c = _at(tn, sl), _at(tf, sl)
+            t, prim, u, v = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT")
+            geom = np.where(prim >= 0, 0, -1)
+            for k, obj in enumerate(self.objects):
+                # Cast in object coordinates, only as far as the nearest hit so far
+                o_k, d_k = self._object_rays(k, o_c, d_c)
+                tf_k = np.minimum(tf_c, t)
+                t_k, p_k, u_k, v_k = obj.caster._cast_chunk(o_k, d_k, tn_c, tf_k, "INTERSECT")
+                closer = (p_k >= 0) & (t_k < t)
+                t = np.where(closer, t_k, t)
+                prim = np.where(closer, p_k, prim)
+                u = np.where(closer, u_k, u)
+                v = np.where(closer, v_k, v)
+                geom = np.where(closer, k + 1, geom)
+            hits.t[sl], hits.prim_id[sl], hits.u[sl], hits.v[sl] = t, prim, u, v
+            hits.geom_id[sl] = geom
+
+        _parallel_chunks(job, o.shape[0])
+        return hits
+
+    def occluded(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        tnear: float | np.ndarray = 0.0,
+        tfar: float | np.ndarray = np.inf,
+    ) -> np.ndarray:
+        """bool (N,): True where the scene or any object blocks the ray in ``[tnear, tfar]``."""
+        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
+        blocked = np.zeros(o.shape[0], dtype=bool)
+
+        def job(sl: slice) -> None:
+            o_c, d_c = _unit_chunk(o, d, sl)
+            tn_c = np.broadcast_to(_at(tn, sl), (o_c.shape[0],))
+            tf_c = np.broadcast_to(_at(tf, sl), (o_c.shape[0],))
+            b = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]
+            for k, obj in enumerate(self.objects):
+                todo = ~b
+                if not todo.any():
+                    break
+                o_k, d_k = self._object_rays(k, o_c[todo], d_c[todo])
+                b[todo] = obj.caster._cast_chunk(o_k, d_k, tn_c[todo], tf_c[todo], "OCCLUDED")[0]
+            blocked[sl] = b
+
+        _parallel_chunks(job, o.shape[0])
+        return blocked
+
+
+def offset_origins(
+    points: np.ndarray,
+    normals: np.ndarray,
+    eps: float,
+    directions: np.ndarray | None = None,
+) -> np.ndarray:
+    """Ray origins moved ``eps`` metres off their surface, to avoid hitting it again.
+
+    Parameters
+    ----------
+    points : float array (N, 3), metres, on a surface
+    normals : float array (N, 3), the surface normals there (any non-zero length)
+    eps : float, metres, > 0 (e.g. 1e-4 for a room a few metres across in float32)
+    directions : optional float array (N, 3)
+        The rays' directions: each normal is flipped into the hemisphere of its ray, so a
+        ray leaving the back of a surface is pushed to the back.
+
+    Returns
+    -------
+    float64 array (N, 3): ``points + eps * unit_normal``.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    n = np.asarray(normals, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or n.shape != p.shape:
+        raise RayCastError(f"points and normals must both be (N, 3), got {p.shape}, {n.shape}")
+    if not (np.isfinite(eps) and eps > 0):
+        raise RayCastError(f"eps must be a positive finite distance in metres, got {eps}")
+    length = np.linalg.norm(n, axis=1)
+    bad = ~np.isfinite(length) | (length <= 1e-30)
+    if bad.any():
+        raise RayCastError(
+            f"{int(bad.sum())} normals are zero or not finite (first: row {np.argmax(bad)})"
+        )
+    unit = n / length[:, None]
+    if directions is not None:
+        d = np.asarray(directions, dtype=np.float64)
+        if d.shape != p.shape:
+            raise RayCastError(f"directions must be {p.shape}, got {d.shape}")
+        unit = np.where((np.einsum("ij,ij->i", unit, d) < 0)[:, None], -unit, unit)
+    return p + eps * unit
