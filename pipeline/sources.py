@@ -10,7 +10,8 @@ Source artifacts (name: tree contents):
 
 - ``scene.views``: ``views.json`` — view names in order, and which have HDR or brackets.
 - ``photos.brackets``: ``brackets.json`` and ``<view>/<i><ext>`` — the LDR exposure brackets.
-- ``hdr`` (only when every view has ``hdr``): ``<view><ext>`` — the linear HDR photographs.
+- ``hdr`` (only when every view has ``hdr``): ``<view><ext>`` — the linear HDR photographs;
+  ``photos.given_hdr`` holds those given when only some views have one.
 - ``photos.reconstruction``: extra photos for camera and geometry reconstruction.
 - ``cameras``: the COLMAP model folder as given.
 - ``geometry.source``: the mesh file as given (``mesh<ext>``).
@@ -80,10 +81,15 @@ def put_sources(store: ArtifactStore, bundle: Bundle) -> dict[str, str]:
     bracket_files["brackets.json"] = _json_bytes(bracket_index)
     sources["photos.brackets"] = store.put_files(bracket_files)
 
-    if all(v.hdr is not None for v in m.views):
-        sources["hdr"] = store.put_files(
-            {f"{v.name}{Path(v.hdr).suffix.lower()}": bundle.path(v.hdr) for v in m.views}
-        )
+    given_hdr = {
+        f"{v.name}{Path(v.hdr).suffix.lower()}": bundle.path(v.hdr)
+        for v in m.views
+        if v.hdr is not None
+    }
+    if len(given_hdr) == len(m.views):
+        sources["hdr"] = store.put_files(given_hdr)
+    elif given_hdr:
+        sources["photos.given_hdr"] = store.put_files(given_hdr)
     if m.photos_for_reconstruction is not None:
         sources["photos.reconstruction"] = store.put_tree_from(
             bundle.path(m.photos_for_reconstruction)

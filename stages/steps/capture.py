@@ -12,21 +12,27 @@ from pipeline.stage import StageContext, StageParams, stage
 class HdrMergeParams(StageParams):
     method: Literal["debevec", "robertson"] = Field("debevec", description="camera response fit")
     align: bool = Field(True, description="align hand-held brackets (median threshold bitmaps)")
-    samples: int = Field(70, ge=10, le=10000, description="pixels sampled for the response fit")
-    smoothness: float = Field(10.0, gt=0, description="Debevec-Malik smoothness weight (lambda)")
+    samples: int | None = Field(
+        None, ge=10, le=100000, description="pixels sampled for the response fit (None: auto)"
+    )
+    smoothness: float = Field(50.0, gt=0, description="Debevec-Malik smoothness weight (lambda)")
 
 
 @stage(
     name="hdr_merge",
     version="1",
     inputs={"brackets": "photos.brackets", "views": "scene.views"},
+    optional_inputs={"given_hdr": "photos.given_hdr"},
     outputs=("hdr", "camera_response"),
     params=HdrMergeParams,
+    exports={"camera_response/response.png": "camera_response.png"},
     libraries=("opencv-contrib-python-headless", "OpenImageIO", "numpy"),
 )
 def hdr_merge(ctx: StageContext) -> None:
     """Merge each view's exposure brackets into linear radiance (Debevec-Malik)."""
-    raise NotImplementedError("HDR merge stage body (issue 6)")
+    from stages.steps.capture_hdr import run_hdr_merge
+
+    run_hdr_merge(ctx)
 
 
 class ReconstructCamerasParams(StageParams):
