@@ -138,3 +138,111 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+# --- reconstruction
+# Camera and geometry reconstruction (issue 6) on the Mitsuba-rendered multi-view room of
+# tests/multiview_scene.py: the time of each stage next to its error against the known truth
+# (camera centres after a similarity, metric scale, up, room planes, coverage, point distances).
+
+
+def _plane_error_m(scene, mesh, world_from_mesh) -> float:
+    """Largest distance of a true face's corners to its reconstructed polygon's plane, metres."""
+    worst = 0.0
+    for face in scene.faces:
+        best = None
+        for k in range(len(mesh.polygon_names)):
+            tri = world_from_mesh(mesh.vertices[mesh.faces[mesh.face_polygon == k]].reshape(-1, 3))
+            n = np.cross(tri[1] - tri[0], tri[2] - tri[0])
+            n /= np.linalg.norm(n)
+            if best is None or n @ face.normal > best[0]:
+                best = (float(n @ face.normal), n, tri[0])
+        worst = max(worst, float(np.abs((face.corners - best[2]) @ best[1]).max()))
+    return worst
+
+
+def reconstruction_bench() -> None:
+    import math
+    import tempfile
+
+    import stages.steps  # noqa: F401
+    from pipeline.stage import StageContext, registered_stages
+    from stages.cameras import load_cameras
+    from stages.mesh_io import load_polygon_mesh
+    from stages.steps.capture import ReconstructGeometryParams
+    from stages.steps.capture_recon import run_reconstruct_geometry
+    from tests.multiview_scene import (
+        distance_scale,
+        make_scene,
+        run_camera_stage,
+        stage_inputs,
+        umeyama,
+        write_colmap_text,
+    )
+
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="relight-bench-recon-") as tmp:
+        root = Path(tmp)
+        start = time.perf_counter()
+        scene = make_scene(root / "room")
+        rows.append(("render (Mitsuba, 8 views 480x360)", time.perf_counter() - start, ""))
+        names = sorted(scene.views)
+        truth = np.array([scene.cameras[n].center_in_world for n in names])
+        scales = {
+            "distance": distance_scale(scene, "view0", [[60.0, 100.0], [240.0, 340.0]]),
+            "aruco": {"aruco": {"dictionary": "DICT_4X4_50", "marker_size_m": scene.marker_size_m}},
+        }
+        models = {}
+        for label, scale in scales.items():
+            start = time.perf_counter()
+            model, figures = run_camera_stage(scene, scale, root / f"cameras_{label}")
+            seconds = time.perf_counter() - start
+            cams = load_cameras(model)
+            recon = np.array([cams[n].center_in_world for n in names])
+            s, R, _, residuals = umeyama(recon, truth)
+            up = math.degrees(math.acos(min(1.0, float(R[:, 2] @ [0, 0, 1]))))
+            error = (
+                f"centres {residuals.max() / scene.room_diagonal_m:.3%} of diag, scale "
+                f"{s - 1:+.3%} (stated {figures['scale_rel_std']:.3%}), up {up:.2f} deg, "
+                f"reproj {figures['mean_reprojection_error_px']:.3f} px"
+            )
+            rows.append((f"reconstruct_cameras ({label} scale)", seconds, error))
+            models[label] = model
+        sources = {"true cameras": (write_colmap_text(scene, root / "true"), None)}
+        sources["distance-scaled cameras"] = (models["distance"], load_cameras(models["distance"]))
+        for label, (model, cams) in sources.items():
+            out = root / f"geometry_{len(rows)}"
+            inputs = stage_inputs(out, scene, None)
+            inputs = {"hdr": inputs["hdr"], "views": inputs["views"], "cameras": model}
+            (out / "geometry").mkdir()
+            spec = registered_stages()["reconstruct_geometry"]
+            ctx = StageContext(
+                spec, ReconstructGeometryParams(), inputs, {"geometry.source": out / "geometry"}
+            )
+            start = time.perf_counter()
+            run_reconstruct_geometry(ctx)
+            seconds = time.perf_counter() - start
+            mesh = load_polygon_mesh(out / "geometry" / "mesh.ply")
+            if cams is None:
+                transform = lambda x: x  # noqa: E731
+            else:
+                recon = np.array([cams[n].center_in_world for n in names])
+                _, R, t, _ = umeyama(recon, truth, with_scale=False)
+                transform = lambda x, R=R, t=t: x @ R.T + t  # noqa: E731
+            f = ctx.figures
+            error = (
+                f"planes {1000 * _plane_error_m(scene, mesh, transform):.1f} mm, "
+                f"{len(mesh.polygon_names)} polygons, closed {f['closed_room']}, coverage min "
+                f"{f['min_view_coverage']:.3f}, points {f['points']} at median "
+                f"{1000 * f['point_distance_median_m']:.1f} / p90 "
+                f"{1000 * f['point_distance_p90_m']:.1f} mm"
+            )
+            rows.append((f"reconstruct_geometry ({label})", seconds, error))
+    print(f"\nCamera and geometry reconstruction, {os.cpu_count()} cpus, multi-view Mitsuba room")
+    print(f"{'stage':45} {'seconds':>8}  error")
+    for stage, seconds, error in rows:
+        print(f"{stage:45} {seconds:8.2f}  {error}")
+
+
+if __name__ == "__main__":
+    reconstruction_bench()

@@ -77,7 +77,8 @@ class ViewCamera:
             fx, fy, cx, cy = _pinhole(self)
             pixels = np.stack([xy[:, 0] * fx + cx, xy[:, 1] * fy + cy], axis=1)
         else:
-            pixels = np.asarray(_make_camera(self).img_from_cam(xy), dtype=np.float64)
+            xyz = np.column_stack([xy, np.ones(len(xy))])
+            pixels = np.asarray(_make_camera(self).img_from_cam(xyz), dtype=np.float64)
         return pixels, depth
 
     def focal_px(self) -> float:

@@ -51,17 +51,24 @@ class ReconstructCamerasParams(StageParams):
     optional_inputs={"extra_photos": "photos.reconstruction"},
     outputs=("cameras",),
     params=ReconstructCamerasParams,
-    libraries=("pycolmap", "opencv-contrib-python-headless", "numpy"),
+    libraries=("pycolmap", "opencv-contrib-python-headless", "open3d", "OpenImageIO", "numpy"),
     exports={"cameras/": "cameras/"},
 )
 def reconstruct_cameras(ctx: StageContext) -> None:
     """Cameras by COLMAP (pycolmap) from the photos; metric scale from markers or a distance."""
-    raise NotImplementedError("camera reconstruction (issue 6)")
+    from stages.steps.capture_recon import run_reconstruct_cameras
+
+    run_reconstruct_cameras(ctx)
 
 
 class ReconstructGeometryParams(StageParams):
     plane_distance_m: float = Field(0.02, gt=0, description="RANSAC plane inlier distance, metres")
     min_plane_points: int = Field(200, ge=10, description="smallest plane kept, points")
+    max_planes: int = Field(12, ge=1, description="planes segmented at most")
+    max_num_features: int = Field(8192, ge=100, description="SIFT features per image")
+    coverage_stride_px: int = Field(4, ge=1, description="pixel stride of the coverage check")
+    objects: bool = Field(True, description="mesh non-planar point clusters as objects")
+    seed: int = Field(0, description="random seed (RANSAC)")
 
 
 @stage(
@@ -70,8 +77,10 @@ class ReconstructGeometryParams(StageParams):
     inputs={"cameras": "cameras", "hdr": "hdr", "views": "scene.views"},
     outputs=("geometry.source",),
     params=ReconstructGeometryParams,
-    libraries=("pycolmap", "open3d", "pymeshlab", "numpy"),
+    libraries=("pycolmap", "open3d", "scipy", "embreex", "OpenImageIO", "numpy"),
 )
 def reconstruct_geometry(ctx: StageContext) -> None:
     """Planar polygons (Open3D RANSAC) and meshes from the reconstruction, with named polygons."""
-    raise NotImplementedError("geometry reconstruction (issue 6)")
+    from stages.steps.capture_recon import run_reconstruct_geometry
+
+    run_reconstruct_geometry(ctx)

@@ -85,8 +85,7 @@ def run_reconstruct_cameras(ctx: StageContext) -> None:
     from stages.markers import (
         ScaleError,
         aruco_dictionary,
-        detect_markers,
-        marker_image,
+        find_markers,
         scale_from_distance,
         scale_from_markers,
         surface_point_from_pixel,
@@ -157,8 +156,8 @@ def run_reconstruct_cameras(ctx: StageContext) -> None:
             detections = {}
             for name in result.registered:
                 linear = image_size(photos[name]).dtype in FLOAT_TYPES
-                grey = marker_image(read_image(photos[name], rgb=True), linear=linear)
-                detections[name] = detect_markers(grey, dictionary)
+                rgb = read_image(photos[name], rgb=True)
+                detections[name] = find_markers(rgb, dictionary, linear=linear)
             fit = scale_from_markers(cams, detections, float(scale["aruco"]["marker_size_m"]))
         else:
             surface = []
@@ -295,6 +294,11 @@ def run_reconstruct_geometry(ctx: StageContext) -> None:
             observers = np.concatenate([observers, dense.observers])
             ctx.figures["dense_points"] = int(len(dense.points))
     ctx.figures["points"] = int(len(xyz))
+    if len(xyz) == 0:
+        raise StageFailure(
+            f"reconstruct_geometry: no 3D points: the COLMAP model has none and {len(names)} "
+            "view(s) gave no triangulated matches (two or more overlapping views are needed)"
+        )
 
     # Up: from the camera stage's frame, else the cameras' mean image-up direction
     info_path = model_dir / "reconstruction.json"
