@@ -172,7 +172,10 @@ def _extract_tar(archive: Path, dest: Path, limits: BundleLimits) -> list[Proble
     except tarfile.TarError as exc:
         return [Problem(archive.name, f"not a readable tar file ({exc})")]
     with tf:
-        members = tf.getmembers()
+        try:
+            members = tf.getmembers()
+        except (tarfile.TarError, OSError, EOFError) as exc:
+            return [Problem(archive.name, f"not a readable tar file ({exc})")]
         if len(members) > limits.max_entries:
             return [
                 Problem(archive.name, f"{len(members)} entries; the limit is {limits.max_entries}")
@@ -293,11 +296,13 @@ def open_bundle(
     limits: BundleLimits = BundleLimits(),
     deep: bool = True,
     plugins: tuple[str, ...] = DEFAULT_PLUGINS,
+    work_dir: Path | None = None,
 ) -> Bundle:
     """Open a bundle directory or archive; raises BundleError with every problem found.
 
     ``deep`` also runs the file-level checks (images, cameras, meshes) that the stage
-    packages ``plugins`` registered."""
+    packages ``plugins`` registered. Archives are unpacked under ``work_dir`` (default: the
+    system's temporary folder) and removed again on any error or on :meth:`Bundle.close`."""
     source = Path(source)
     if deep:
         load_plugins(plugins)
@@ -307,14 +312,18 @@ def open_bundle(
     if source.is_dir():
         root = source.resolve()
     else:
-        tmp = Path(tempfile.mkdtemp(prefix="relight-bundle-"))
+        tmp = Path(tempfile.mkdtemp(prefix="relight-bundle-", dir=work_dir))
         name = source.name.lower()
-        if name.endswith(".zip"):
-            problems = _extract_zip(source, tmp, limits)
-        elif name.endswith((".tar", ".tar.gz", ".tgz", ".tar.xz", ".tar.bz2")):
-            problems = _extract_tar(source, tmp, limits)
-        else:
-            problems = [Problem(source.name, "a bundle is a folder, a .zip or a .tar")]
+        try:
+            if name.endswith(".zip"):
+                problems = _extract_zip(source, tmp, limits)
+            elif name.endswith((".tar", ".tar.gz", ".tgz", ".tar.xz", ".tar.bz2")):
+                problems = _extract_tar(source, tmp, limits)
+            else:
+                problems = [Problem(source.name, "a bundle is a folder, a .zip or a .tar")]
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
         if problems:
             shutil.rmtree(tmp, ignore_errors=True)
             raise BundleError(problems)

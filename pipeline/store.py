@@ -24,7 +24,9 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import tempfile
+import time
 import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
@@ -113,7 +115,7 @@ class ArtifactStore:
     @contextlib.contextmanager
     def staging_dir(self) -> Iterator[Path]:
         """A fresh directory under tmp/ that is removed on exit (committed trees are moved out)."""
-        path = Path(tempfile.mkdtemp(prefix=f"{os.getpid()}-", dir=self.root / "tmp"))
+        path = Path(tempfile.mkdtemp(prefix=f"{_owner()}-", dir=self.root / "tmp"))
         try:
             yield path
         finally:
@@ -191,14 +193,14 @@ class ArtifactStore:
         if missing:
             raise RuntimeError(f"refusing to commit {record.stage}: trees missing {missing}")
         path = self._record_path(record.key)
-        tmp = self.root / "tmp" / f"{os.getpid()}-rec-{uuid.uuid4().hex}.json"
+        tmp = self.root / "tmp" / f"{_owner()}-rec-{uuid.uuid4().hex}.json"
         tmp.write_text(json.dumps(record.to_json(), indent=1, sort_keys=True))
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
         _fsync_dir(path.parent)
         index = self.root / "index" / f"{record.stage}.json"
-        itmp = self.root / "tmp" / f"{os.getpid()}-idx-{uuid.uuid4().hex}.json"
+        itmp = self.root / "tmp" / f"{_owner()}-idx-{uuid.uuid4().hex}.json"
         itmp.write_text(json.dumps({"key": record.key}))
         os.replace(itmp, index)
 
@@ -222,12 +224,22 @@ class ArtifactStore:
             return None
         return self.read_record(key)
 
-    def clean_tmp(self) -> int:
-        """Remove staging leftovers of processes that are no longer alive."""
+    def clean_tmp(self, foreign_age_s: float = 24 * 3600) -> int:
+        """Remove staging leftovers of this host's dead processes, and those of other hosts
+        (a shared store) older than ``foreign_age_s``."""
         removed = 0
+        host = _host()
         for path in (self.root / "tmp").iterdir():
-            pid_text = path.name.split("-", 1)[0]
-            if pid_text.isdigit() and _pid_alive(int(pid_text)):
+            owner_host, _, rest = path.name.partition("~")
+            pid_text = rest.split("-", 1)[0]
+            if owner_host != host or not pid_text.isdigit():
+                try:
+                    age = time.time() - path.stat().st_mtime
+                except FileNotFoundError:
+                    continue
+                if age < foreign_age_s:
+                    continue
+            elif _pid_alive(int(pid_text)):
                 continue
             if path.is_dir():
                 shutil.rmtree(path, ignore_errors=True)
@@ -235,6 +247,15 @@ class ArtifactStore:
                 path.unlink(missing_ok=True)
             removed += 1
         return removed
+
+
+def _host() -> str:
+    return socket.gethostname().replace("~", "_").replace("-", "_")
+
+
+def _owner() -> str:
+    """Staging names start with ``host~pid`` so a shared store knows whose they are."""
+    return f"{_host()}~{os.getpid()}"
 
 
 def _pid_alive(pid: int) -> bool:

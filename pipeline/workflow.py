@@ -171,7 +171,7 @@ def run_bundle(
     with open_bundle(bundle_path, plugins=plugins) as bundle:
         prepared = prepare(store, bundle, overrides, plugins=plugins, on_event=on_event)
     result = prepared.runner.run(prepared.sources, prepared.facts, executor)
-    report = write_run(out_dir, store, prepared, result, str(bundle_path), plugins)
+    report = write_run(out_dir, store, prepared, result, Path(bundle_path).name, plugins)
     return result, report
 
 

@@ -195,6 +195,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", type=Path, default=Path("relight-data"), help="service data folder")
     p.add_argument("--database", default=None, help="SQLAlchemy URL (default SQLite in --data)")
     p.add_argument("--executor", default="local", help="local or dask://HOST:PORT")
+    p.add_argument(
+        "--create-key",
+        metavar="TENANT",
+        default=None,
+        help="print a new API key for TENANT and exit",
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, help="local stage worker processes (default 2)"
+    )
     p.set_defaults(func=cmd_serve)
     return parser
 

@@ -35,11 +35,19 @@ class InverseRadiosityParams(StageParams):
     max_reflectance: float = Field(
         0.98, gt=0, lt=1, description="recovered reflectances clamp here"
     )
+    min_lit_fraction: float = Field(
+        0.5, gt=0, le=1, description="share of a polygon's patches lit for EQ2 to use it"
+    )
+    outer_iterations: int = Field(4, ge=1, le=20, description="passes re-estimating unseen patches")
+    unseen_reflectance: float | Literal["known", "mean"] = Field(
+        0.7, description="reflectance assumed for polygons no view shows"
+    )
+    seed: int = Field(0, description="random seed of the light-box samples")
 
 
 @stage(
     name="inverse_radiosity",
-    version="1",
+    version="2",  # first implementation
     inputs={
         "patches": "patches",
         "patch_radiosity": "patch_radiosity",
@@ -48,6 +56,7 @@ class InverseRadiosityParams(StageParams):
         "known": "known_reflectance",
         "geometry": "geometry",
     },
+    optional_inputs={"cameras": "cameras"},
     outputs=("light", "materials"),
     params=InverseRadiosityParams,
     libraries=("embreex", "numpy", "scipy"),
@@ -59,4 +68,6 @@ class InverseRadiosityParams(StageParams):
 )
 def inverse_radiosity(ctx: StageContext) -> None:
     """The goniometric and every polygon's reflectance from one known reflectance (EQ1/EQ2)."""
-    raise NotImplementedError("inverse radiosity (issue 4)")
+    from stages.steps.light_impl import run_inverse_radiosity
+
+    run_inverse_radiosity(ctx)

@@ -29,7 +29,7 @@ def geometry(ctx: StageContext) -> None:
 
 
 class PatchParams(StageParams):
-    target_size_m: float = Field(0.25, gt=0.005, le=10.0, description="patch edge length, metres")
+    target_size_m: float = Field(0.35, gt=0.005, le=10.0, description="patch edge length, metres")
 
 
 @stage(
@@ -49,11 +49,14 @@ def patches(ctx: StageContext) -> None:
 
 class PatchRadiosityParams(StageParams):
     min_pixels: int = Field(4, ge=1, description="pixels a view must show of a patch to count")
+    edge_margin_px: int = Field(1, ge=0, le=10, description="pixels dropped near other polygons")
+    min_view_cos: float = Field(0.05, ge=0, lt=1, description="grazing views dropped below this")
+    max_points: int = Field(64, ge=1, le=4096, description="pixel footprints kept per patch")
 
 
 @stage(
     name="patch_radiosity",
-    version="1",
+    version="2",  # first implementation
     inputs={
         "patches": "patches",
         "geometry": "geometry",
@@ -67,18 +70,24 @@ class PatchRadiosityParams(StageParams):
 )
 def patch_radiosity(ctx: StageContext) -> None:
     """Mean HDR radiance of every patch over every view that sees it unoccluded."""
-    raise NotImplementedError("patch radiosities from photographs (issue 4)")
+    from stages.steps.light_impl import run_patch_radiosity
+
+    run_patch_radiosity(ctx)
 
 
 class FormFactorParams(StageParams):
-    samples_per_pair: int = Field(16, ge=1, le=4096, description="MC point pairs per patch pair")
+    samples_far: int = Field(4, ge=2, le=4096, description="MC point pairs per far patch pair")
+    samples_near: int = Field(64, ge=2, le=4096, description="MC point pairs per near patch pair")
+    hemisphere_strata: int = Field(
+        24, ge=1, le=256, description="m: m x m cosine rays per patch measure its row sum"
+    )
     max_patches: int = Field(12_000, ge=1, description="dense form factors up to this many patches")
     seed: int = Field(0, description="random seed of the sample points")
 
 
 @stage(
     name="form_factors",
-    version="1",
+    version="2",  # first implementation
     inputs={"patches": "patches", "geometry": "geometry"},
     outputs=("form_factors",),
     params=FormFactorParams,
@@ -86,4 +95,6 @@ class FormFactorParams(StageParams):
 )
 def form_factors(ctx: StageContext) -> None:
     """Patch-to-patch form factors with Embree visibility, and their standard errors."""
-    raise NotImplementedError("form factors stage body (issue 3)")
+    from stages.steps.scene_impl import run_form_factors
+
+    run_form_factors(ctx)

@@ -49,3 +49,43 @@ def run_patches(ctx: StageContext) -> None:
     patches = make_patches(mesh, ctx.params.target_size_m)
     save_patches(patches, ctx.output("patches"))
     ctx.figures.update(patches=int(len(patches.areas)), area_m2=float(patches.areas.sum()))
+
+
+def run_form_factors(ctx: StageContext) -> None:
+    import numpy as np
+
+    from stages.form_factors import FormFactorError, form_factors
+    from stages.patches import load_patches
+    from stages.raycast import RayCaster
+
+    p = ctx.params
+    patches = load_patches(ctx.input("patches"))
+    triangles = np.asarray(patches.vertices)[np.asarray(patches.triangles)]
+    caster = RayCaster(patches.vertices, patches.triangles)
+    try:
+        result = form_factors(
+            triangles,
+            caster,
+            rng=np.random.default_rng(p.seed),
+            normals=np.asarray(patches.normals),
+            samples_far=p.samples_far,
+            samples_near=p.samples_near,
+            hemisphere_strata=p.hemisphere_strata,
+            max_patches=p.max_patches,
+        )
+    except FormFactorError as exc:
+        raise StageFailure(f"form_factors: {exc}") from None
+    out = ctx.output("form_factors")
+    np.save(out / "F.npy", result.F)
+    np.save(out / "row_stderr.npy", result.row_stderr)
+    np.save(out / "row_sum.npy", result.row_sum)
+    ctx.figures.update(
+        patches=int(result.F.shape[0]),
+        rays=int(result.rays),
+        near_pairs=int(result.near_pairs),
+        far_pairs=int(result.far_pairs),
+        memory_bytes=int(result.memory_bytes),
+        row_sum_max=float(result.row_sum.max()),
+        row_stderr_max=float(result.row_stderr.max()),
+        degenerate_patches=int(result.degenerate.sum()),
+    )

@@ -1,0 +1,183 @@
+"""Benchmark: error of every reconstruction result against the time it took, per patch size.
+
+On the Mitsuba example room (``../shared/data/scenes/example-room``, truth in ``truth.json``)
+with its true light position and its one known reflectance, for each patch size: the time of
+patch meshing, patch radiosities from the photo, form factors, the light's geometric term and
+the inverse radiosity (Grosch, Müller, Kresse 2003, sections 2.2-2.3), next to
+
+* the worst and mean relative reflectance error of the directly lit polygons (joint refinement,
+  and the propagation alone),
+* the intensity samples inside the beam: median and 90th percentile of |dI| / |I| (RGB norm)
+  and the per-channel median bias,
+* with ``--rerender``: the re-render's per-pixel mean relative error against the photo, next to
+  Mitsuba's noise floor (the same measure against ``truth_photo_second_seed.exr``).
+
+Run ``.venv/bin/python bench/reconstruct.py [--sizes 0.6 0.5 0.35 0.25] [--rerender]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stages.cameras import load_cameras  # noqa: E402
+from stages.form_factors import form_factors  # noqa: E402
+from stages.imageio import read_image  # noqa: E402
+from stages.inverse_radiosity import free_fraction, light_geometry, reconstruct  # noqa: E402
+from stages.mesh_io import load_polygon_mesh  # noqa: E402
+from stages.patch_radiosity import ViewImage, measure_patch_radiosity  # noqa: E402
+from stages.patches import make_patches  # noqa: E402
+from stages.raycast import RayCaster  # noqa: E402
+
+SCENE = ROOT.parent / "shared" / "data" / "scenes" / "example-room"
+MIN_SHARE = 0.02  # polygons counted as directly lit: some direct light in their samples
+
+
+def spot(truth: dict, dirs: np.ndarray) -> np.ndarray:
+    """The true intensity: on-axis RGB x (1 inside beam_deg, linear to 0 at cutoff_deg)."""
+    axis = np.asarray(truth["light_axis"], float)
+    axis /= np.linalg.norm(axis)
+    ang = np.degrees(np.arccos(np.clip(dirs @ axis, -1, 1)))
+    f = np.clip((truth["cutoff_deg"] - ang) / (truth["cutoff_deg"] - truth["beam_deg"]), 0, 1)
+    return f[:, None] * np.asarray(truth["light_rgb_on_axis"], float), ang
+
+
+def rerender_error(mesh, patches, F, rec, geo, cam, photo, position, extent) -> float:
+    """Per-pixel mean relative error of a forward render with the recovered light/materials."""
+    from stages.indirect import patch_solution
+    from stages.radiosity import solve_radiosity
+    from stages.render_view import image_errors, render_view
+
+    rho_patch = rec.rho[patches.polygon]
+    E = rec.goniometric.intensity_world(geo.direction, rec.luminaire_from_world) * geo.G[:, None]
+    B = solve_radiosity(F, np.minimum(rho_patch, 0.999), E).B
+    solution = patch_solution(patches, B, F, rho_patch)
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    render = render_view(
+        cam,
+        mesh,
+        caster,
+        rec.rho,
+        lambda d: rec.goniometric.intensity_world(d, rec.luminaire_from_world),
+        np.asarray(position, float),
+        np.asarray(extent, float),
+        solution,
+        rng=np.random.default_rng(0),
+        shadow_rays=16,
+    )
+    return image_errors(render.radiance, photo).pixel
+
+
+def main(sizes: list[float], rerender: bool) -> None:
+    if not SCENE.is_dir():
+        print(f"example room not found at {SCENE}")
+        return
+    truth = json.loads((SCENE / "truth.json").read_text())
+    scene = json.loads((SCENE / "bundle/scene.json").read_text())
+    mesh = load_polygon_mesh(SCENE / "bundle/geometry/scene.obj")
+    cam = load_cameras(SCENE / "bundle/cameras")["view0"]
+    photo = read_image(SCENE / "bundle/photos/view0.exr", rgb=True)
+    known = scene["known_reflectance"]
+    extent = scene["light"].get("extent") or [0.0, 0.0, 0.0]
+    ref = {n: np.asarray(v, float) for n, v in truth["reflectances"].items()}
+    floor = None
+    if rerender:
+        from stages.render_view import image_errors
+
+        second = read_image(SCENE / "truth_photo_second_seed.exr", rgb=True)
+        floor = image_errors(second, photo).pixel
+    header = (
+        f"{'patch m':>7} {'P':>5} {'t_pr':>5} {'t_F':>6} {'t_geo':>5} {'t_inv':>5} "
+        f"{'rho max':>7} {'rho mean':>8} {'prop max':>8} {'I med':>6} {'I p90':>6} "
+        f"{'I bias R/G/B':>20}" + (f" {'rerender':>8} {'floor':>6}" if rerender else "")
+    )
+    print(header)
+    for size in sizes:
+        rng = np.random.default_rng(0)
+        t0 = time.perf_counter()
+        patches = make_patches(mesh, size)
+        caster = RayCaster(patches.vertices, patches.triangles)
+        measured = measure_patch_radiosity(patches, [ViewImage("view0", cam, photo)], caster=caster)
+        t_pr = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        ff = form_factors(
+            patches.vertices[patches.triangles], caster, rng=rng, normals=patches.normals
+        )
+        t_F = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        geo = light_geometry(
+            patches,
+            caster,
+            truth["light_position"],
+            measured.point_offsets,
+            measured.points,
+            rng=rng,
+            extent=extent,
+        )
+        free = free_fraction(patches, caster, rng=rng)
+        t_geo = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        rec = reconstruct(
+            patches,
+            measured.B,
+            math.pi * measured.L_stderr,
+            measured.seen,
+            ff.F,
+            geo,
+            patches.polygon_names.index(known["polygon"]),
+            np.asarray(known["rgb"], float),
+            F_row_stderr=ff.row_stderr,
+            free=free,
+        )
+        t_inv = time.perf_counter() - t0
+        lit = [
+            k for k, s in enumerate(rec.status) if s == "direct" and rec.direct_share[k] > MIN_SHARE
+        ]
+        names = patches.polygon_names
+        err = [float(np.abs(rec.rho[k] / ref[names[k]] - 1).max()) for k in lit]
+        prop = [float(np.abs(rec.propagation_rho[k] / ref[names[k]] - 1).max()) for k in lit]
+        It, ang = spot(truth, rec.sample_direction)
+        inside = ang <= truth["beam_deg"]
+        rel = np.linalg.norm(rec.sample_intensity - It, axis=1) / np.maximum(
+            np.linalg.norm(It, axis=1), 1e-30
+        )
+        bias = np.median(rec.sample_intensity[inside] / It[inside] - 1, axis=0)
+        line = (
+            f"{size:7.2f} {len(patches):5d} {t_pr:5.1f} {t_F:6.1f} {t_geo:5.1f} {t_inv:5.1f} "
+            f"{max(err):7.4f} {np.mean(err):8.4f} {max(prop):8.4f} "
+            f"{np.median(rel[inside]):6.4f} {np.percentile(rel[inside], 90):6.4f} "
+            f"{'/'.join(f'{b:+.4f}' for b in bias):>20}"
+        )
+        if rerender:
+            try:
+                e = rerender_error(
+                    mesh, patches, ff.F, rec, geo, cam, photo, truth["light_position"], extent
+                )
+                line += f" {e:8.4f} {floor:6.4f}"
+            except Exception as exc:  # the renderer is another module, still changing
+                line += f" rerender failed: {exc}"
+        print(line, flush=True)
+    print(
+        "rho: max / mean relative error (worst channel) of the directly lit polygons "
+        f"({', '.join(names[k] for k in lit)}); prop: the propagation alone; I: intensity "
+        "samples inside the beam, |dI|/|I|; times in seconds"
+    )
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.WARNING)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--sizes", type=float, nargs="+", default=[0.6, 0.5, 0.35, 0.25])
+    parser.add_argument("--rerender", action="store_true", help="also re-render the view")
+    args = parser.parse_args()
+    main(args.sizes, args.rerender)
