@@ -13,11 +13,14 @@ class RadiosityParams(StageParams):
     direct_solve_max_patches: int = Field(
         6000, ge=1, description="LU up to this size, GMRES beyond"
     )
+    patch_strata: int = Field(4, ge=2, le=16, description="points per patch for its direct light")
+    shadow_rays: int = Field(4, ge=2, le=256, description="shadow rays per patch point")
+    seed: int = Field(0, description="random seed")
 
 
 @stage(
     name="radiosity",
-    version="1",
+    version="2",  # first implementation
     inputs={
         "patches": "patches",
         "form_factors": "form_factors",
@@ -32,16 +35,21 @@ class RadiosityParams(StageParams):
 )
 def radiosity(ctx: StageContext) -> None:
     """Solve B = rho (E + F B) with the recovered light and reflectances."""
-    raise NotImplementedError("radiosity stage body (issue 3)")
+    from stages.steps.transport_impl import run_radiosity
+
+    run_radiosity(ctx)
 
 
 class RerenderParams(StageParams):
     shadow_rays: int = Field(16, ge=1, le=1024, description="shadow rays per pixel")
+    supersample: int = Field(1, ge=1, le=8, description="sub-pixels per pixel side")
+    gather_strata: int = Field(6, ge=1, le=32, description="m: m x m final-gather rays per pixel")
+    seed: int = Field(0, description="random seed")
 
 
 @stage(
     name="rerender_check",
-    version="1",
+    version="2",  # first implementation
     inputs={
         "radiosity": "radiosity",
         "patches": "patches",
@@ -55,9 +63,11 @@ class RerenderParams(StageParams):
     },
     outputs=("rerender",),
     params=RerenderParams,
-    libraries=("embreex", "OpenImageIO", "numpy"),
+    libraries=("embreex", "OpenImageIO", "pycolmap", "numpy"),
     exports={"rerender/": "check/"},
 )
 def rerender_check(ctx: StageContext) -> None:
     """Re-render every view with the recovered light and materials; per-pixel relative error."""
-    raise NotImplementedError("re-render check (issue 4)")
+    from stages.steps.transport_impl import run_rerender_check
+
+    run_rerender_check(ctx)

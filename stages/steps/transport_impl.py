@@ -290,8 +290,8 @@ def run_radiosity(ctx: StageContext) -> None:
             f"form_factors {F.shape} and patches ({len(patches)}) disagree: were they made "
             "from the same patches?"
         )
-    rho_patch = reflectance_per_patch(patches, mesh.polygon_names, rho)
     try:
+        rho_patch = reflectance_per_patch(patches, mesh.polygon_names, rho)
         fs = solve_forward(
             patches,
             np.asarray(F),
@@ -306,7 +306,8 @@ def run_radiosity(ctx: StageContext) -> None:
             strata=prm.patch_strata,
             shadow_rays=prm.shadow_rays,
         )
-    except (RadiosityInputError, RadiositySolverError) as exc:
+    except (RadiosityInputError, RadiositySolverError, ValueError) as exc:
+        # (ValueError: the direct light's errors, a polygon without reflectance)
         raise StageFailure(f"radiosity: {exc}") from None
     save_radiosity(fs, ctx.output("radiosity"))
     rep = fs.report
@@ -357,21 +358,24 @@ def run_rerender_check(ctx: StageContext) -> None:
                 f"{cam.width}x{cam.height}"
             )
         ctx.progress(i / len(views), f"re-rendering {name}")
-        r = render_view(
-            cam,
-            mesh,
-            caster,
-            rho,
-            light.intensity_world,
-            position,
-            extent,
-            solution,
-            rng=rng,
-            shadow_rays=prm.shadow_rays,
-            supersample=prm.supersample,
-            gather_strata=prm.gather_strata,
-        )
-        e = image_errors(r.radiance, photo, valid=r.covered)
+        try:
+            r = render_view(
+                cam,
+                mesh,
+                caster,
+                rho,
+                light.intensity_world,
+                position,
+                extent,
+                solution,
+                rng=rng,
+                shadow_rays=prm.shadow_rays,
+                supersample=prm.supersample,
+                gather_strata=prm.gather_strata,
+            )
+            e = image_errors(r.radiance, photo, valid=r.covered)
+        except ValueError as exc:  # RenderError, IndirectError, DirectLightError
+            raise StageFailure(f"rerender_check: view {name!r}: {exc}") from None
         write_exr(out / f"{name}.exr", r.radiance)
         write_exr(out / f"{name}_error.exr", e.pixel_map)
         write_png(out / f"{name}.png", tonemap_preview(r.radiance))
