@@ -37,10 +37,11 @@ def test_demo_room_light_position_within_its_reported_uncertainty(tmp_path):
     position, data = fit_position(DEMO / "bundle", tmp_path / "store")
     truth = np.array(json.loads((DEMO / "truth.json").read_text())["light_position"])
     error = np.linalg.norm(position - truth)
-    std = np.array(data["fit"]["std_m"])
-    print(f"demo-room light position error {error * 100:.1f} cm, std {std * 100} cm")
-    assert error < 0.05
-    assert np.all(np.abs(position - truth) < 4 * std + 0.005)
+    std = np.array(data["refinement"]["std_m"])
+    print(f"demo-room light position error {error * 100:.2f} cm, std {std * 100} cm")
+    assert data["source"] == "fit+photometric"
+    assert error < 0.02
+    assert np.all(np.abs(position - truth) < 4 * std + 0.002)
     assert data["fit"]["lines"] + data["fit"]["planes"] >= 3
     assert np.isfinite(data["fit"]["condition_number"])
 
@@ -49,10 +50,15 @@ def test_hidden_shadow_corners_are_found_behind_the_occluder(example_room, tmp_p
     position, data = fit_position(example_room / "bundle", tmp_path / "store")
     truth = np.array(json.loads((example_room / "truth.json").read_text())["light_position"])
     error = np.linalg.norm(position - truth)
-    print(f"example-room light position error {error * 100:.1f} cm (annotations alone)")
+    print(f"example-room light position error {error * 100:.1f} cm (fit+photometric)")
     assert not data["fit"]["outliers"]["lines"] and not data["fit"]["outliers"]["planes"]
-    std = np.array(data["fit"]["std_m"])
-    assert np.all(np.abs(position - truth) < 4 * std), (position, truth, std)
+    std = np.array(data["refinement"]["std_m"])
+    # 5 mm floor: this scene's camera is off by 0.38 px (truth.json camera_check_px)
+    assert np.all(np.abs(position - truth) < 4 * std + 0.005), (position, truth, std)
+    # the visible shadow fixes two directions; the third is flagged, not silently guessed
+    assert data["refinement"]["determined_directions"] >= 2
+    if data["refinement"]["determined_directions"] < 3:
+        assert data["refinement"]["warnings"]
 
 
 def test_too_few_constraints_is_a_clear_stage_failure(tmp_path):

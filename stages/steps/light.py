@@ -13,12 +13,19 @@ from pipeline.stage import StageContext, StageParams, stage
 class LightPositionParams(StageParams):
     loss: Literal["huber", "cauchy", "linear"] = Field("huber", description="robust loss")
     annotation_noise_px: float = Field(0.5, gt=0, description="expected annotation noise, pixels")
+    photometric: bool = Field(True, description="refine the position from the photos' shadows")
+    seed: int = Field(0, description="random seed of the photometric refinement")
 
 
 @stage(
     name="light_position",
-    version="2",  # candidates behind the occluder
-    inputs={"annotations": "light.annotations", "cameras": "cameras", "geometry": "geometry"},
+    version="3",  # photometric refinement from the shadows in the photographs
+    inputs={
+        "annotations": "light.annotations",
+        "cameras": "cameras",
+        "geometry": "geometry",
+        "hdr": "hdr",
+    },
     outputs=("light.position",),
     params=LightPositionParams,
     libraries=("embreex", "numpy", "scipy"),

@@ -180,6 +180,37 @@ def fit_best_combination(line_options, plane_options, loss: str):
     return best[0], best[1], len(combos)
 
 
+def _refine(ctx: StageContext, scene: _Scene, annotations: dict, fit):
+    """Photometric refinement: the position whose predicted shadows match the photos'."""
+    from stages.imageio import read_image
+    from stages.light_refine import refine_light_position
+    from stages.steps.light_impl import _hdr_file
+
+    names = list(scene.cameras)
+    views = [
+        (scene.cameras[n], read_image(_hdr_file(ctx.input("hdr"), n), rgb=True)) for n in names
+    ]
+    entries = annotations.get("shadow_lines", []) + annotations.get("shadow_planes", [])
+    windows = [
+        [
+            np.array(e.get("shadow_pixels", [e.get("shadow_pixel")]), float)
+            for e in entries
+            if e["view"] == n
+        ]
+        for n in names
+    ]
+    return refine_light_position(
+        fit.position,
+        fit.covariance,
+        views,
+        scene.caster,
+        scene.mesh,
+        light_extent=annotations.get("extent"),
+        annotations=windows,
+        rng=np.random.default_rng(ctx.params.seed),
+    )
+
+
 def run_light_position(ctx: StageContext) -> None:
     from stages.cameras import load_cameras
     from stages.light_fit import LightFitError
@@ -199,6 +230,17 @@ def run_light_position(ctx: StageContext) -> None:
         "fit": fit.to_json(),
         "source": "fit",
     }
+    if ctx.params.photometric:
+        refined = _refine(ctx, scene, annotations, fit)
+        result["position"] = [float(c) for c in refined.position]
+        result["refinement"] = refined.to_json()
+        result["source"] = "fit+photometric" if refined.converged else "fit"
+        ctx.figures.update(
+            refinement_converged=bool(refined.converged),
+            determined_directions=int(refined.determined_directions),
+            refined_std_m=[float(s) for s in refined.std_m],
+            refinement_why=refined.why,
+        )
     out = ctx.output("light.position") / "light_position.json"
     out.write_text(json.dumps(result, indent=1))
     ctx.figures.update(
