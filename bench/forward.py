@@ -207,6 +207,9 @@ def main() -> None:
     parser.add_argument("--target-size-m", type=float, default=default_target_size())
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--max-sweeps", type=int, default=2000)
+    parser.add_argument(
+        "--only-transport", action="store_true", help="skip the ray and view-render sections"
+    )
     args = parser.parse_args()
     if not (ROOM / "truth.json").is_file():
         sys.exit(f"example room not found at {ROOM}")
@@ -215,6 +218,15 @@ def main() -> None:
     d = section_direct_light(patches, caster, truth, bundle, args.seed)
     section_solve(patches, ff, truth, d.E)
     section_iterations(ff, d.E, args.max_sweeps)
+    if not args.only_transport:
+        # The other two parts of the forward model, in the same run: rays per second of our
+        # caster against bare embreex, and the view render at 320x240 and 1920x1080
+        import subprocess
+
+        here = Path(__file__).resolve().parent
+        for script in ("raycast.py", "forward_view.py"):
+            header(f"bench/{script}")
+            subprocess.run([sys.executable, str(here / script)], check=True)
 
 
 if __name__ == "__main__":
