@@ -3,6 +3,8 @@ rendering of inserted objects (issue 5; paper sections 3 and 4)."""
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from pipeline.stage import SceneFacts, StageContext, StageParams, stage
@@ -17,11 +19,16 @@ class PixelDataParams(StageParams):
     block_size: int = Field(
         8, ge=1, le=64, description="leaf pixel-block size of the shaft hierarchy"
     )
+    indirect: Literal["gather", "vertex", "constant"] = Field(
+        "gather", description="indirect light: final gathering, or the paper's vertex interpolation"
+    )
+    gather_strata: int = Field(6, ge=1, le=32, description="m: m x m final-gather rays per pixel")
+    seed: int = Field(0, description="random seed")
 
 
 @stage(
     name="pixel_data",
-    version="1",
+    version="2",  # first implementation
     inputs={
         "view": "render.view",
         "cameras": "cameras",
@@ -39,16 +46,28 @@ class PixelDataParams(StageParams):
 )
 def pixel_data(ctx: StageContext) -> None:
     """Per pixel: position, normal, polygon, reflectance, direct and indirect light."""
-    raise NotImplementedError("Pixel Data Array (issue 5)")
+    from stages.steps.insertion_impl import run_pixel_data
+
+    run_pixel_data(ctx)
 
 
 class InsertParams(StageParams):
     adaptive: bool = Field(False, description="choose shadow rays per pixel from the variance")
+    adaptive_min_rays: int = Field(4, ge=1, le=1024, description="rays per pixel before the oracle")
+    oracle_rel_stderr: float = Field(
+        0.02, gt=0, lt=1, description="the oracle stops at this relative standard error"
+    )
+    object_rays: int = Field(64, ge=1, le=4096, description="shadow rays per object pixel")
+    gather_rays: int = Field(16, ge=1, le=1024, description="gather rays for changed indirect")
+    change_threshold: float = Field(
+        3e-3, ge=0, lt=1, description="relative change below which a pixel stays the photo"
+    )
+    seed: int = Field(0, description="random seed")
 
 
 @stage(
     name="insert_objects",
-    version="1",
+    version="2",  # first implementation
     inputs={
         "request": "render.request",
         "pixel_data": "pixel_data",
@@ -73,4 +92,6 @@ class InsertParams(StageParams):
 )
 def insert_objects(ctx: StageContext) -> None:
     """Differential rendering of the inserted objects into the photograph."""
-    raise NotImplementedError("object insertion (issue 5)")
+    from stages.steps.insertion_impl import run_insert_objects
+
+    run_insert_objects(ctx)

@@ -1,0 +1,632 @@
+"""Shaft culling and the pixel-shaft hierarchy: which pixels may an inserted object shadow?
+
+Grosch, Müller, Kresse 2003 (section 3.2) recompute a pixel's direct light only if the virtual
+object meets the *pixel shaft*, the volume between the pixel's visible 3D point and the light,
+and group pixels into blocks whose 3D points' bounding box spans one *pixel-block shaft* to the
+light, nested from single pixels up to the whole image. The shafts are those of Haines &
+Wallace 1991 ("Shaft culling for efficient ray-traced radiosity"): the convex hull of two
+axis-aligned boxes, bounded by the boxes' union box and by planes through the edges where one
+box sticks out on one axis and the other on another axis. Every such plane has both boxes on
+its inner side, so the shaft contains the hull: a test that finds an object outside it is
+conservative (the object misses every segment from the block to the light box).
+
+=====================  ============================================================
+``Shafts``             N shafts: union boxes (N, 3) and up to 12 planes each
+``make_shafts``        shafts between boxes (N, 3) and a box (3,) or (N, 3)
+``boxes_outside``      (N, M) bool: box m lies wholly outside shaft n
+``triangles_outside``  (N, T) bool: triangle t lies wholly outside shaft n
+``ShaftHierarchy``     the quadtree of pixel blocks over an image (``build_hierarchy``)
+``query_hierarchy``    the pixels whose direct light an object may change
+=====================  ============================================================
+
+Conventions: metres, world frame. A plane is ``n . x <= d`` inside, ``n`` unit, in the plane
+of two axes (the third axis is free); unused plane slots have ``n = 0, d = 0`` and never cull.
+The hierarchy's leaves are ``block_size`` x ``block_size`` pixel blocks (8 x 8 culled faster
+than single pixels in NumPy); below a leaf, pixels can be tested one by one, each with its own
+point-to-light shaft. Pixels that see no geometry are in no block and never returned.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+AXIS_PAIRS = ((0, 1), (0, 2), (1, 2))
+"""The axis pairs (i, j) a Haines-Wallace plane can span (it is parallel to the third axis)."""
+
+MAX_PLANES = 12
+"""3 axis pairs x 4 corner combinations: the most planes a shaft of two boxes can need."""
+
+FALLBACK_LEVEL = 2
+"""Levels at or below this (nodes of at most 4 x 4 leaf blocks) may stop culling early."""
+
+PAIRS_PER_CHUNK = 200_000
+"""Shaft-triangle pairs evaluated per NumPy batch (bounds temporary memory to ~100 MB)."""
+
+
+class ShaftError(ValueError):
+    """Bad input to shaft construction or a hierarchy query (shapes, NaN, empty boxes)."""
+
+
+@dataclass(frozen=True)
+class Shafts:
+    """N shafts between pairs of axis-aligned boxes.
+
+    Attributes
+    ----------
+    box_min, box_max : float64 (N, 3), metres: the union box of each pair
+    normal : float64 (N, MAX_PLANES, 3): unit plane normals (outward), 0 for unused slots
+    offset : float64 (N, MAX_PLANES): d of ``n . x <= d`` (inside), 0 for unused slots
+    """
+
+    box_min: np.ndarray
+    box_max: np.ndarray
+    normal: np.ndarray
+    offset: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.box_min.shape[0])
+
+    def take(self, index: np.ndarray) -> Shafts:
+        """The shafts at ``index`` (an integer or boolean index array)."""
+        return Shafts(
+            self.box_min[index], self.box_max[index], self.normal[index], self.offset[index]
+        )
+
+    @property
+    def plane_count(self) -> np.ndarray:
+        """int (N,): planes each shaft uses (besides its union box)."""
+        return (np.abs(self.normal).sum(axis=2) > 0).sum(axis=1)
+
+
+def _boxes(lo: np.ndarray, hi: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    if lo.shape != hi.shape or lo.shape[-1:] != (3,) or lo.ndim > 2:
+        raise ShaftError(
+            f"{what}: min and max must both be (3,) or (N, 3), got {lo.shape}, {hi.shape}"
+        )
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        raise ShaftError(f"{what}: box corners must be finite")
+    if (lo > hi).any():
+        raise ShaftError(f"{what}: a box has min > max (empty box)")
+    return lo, hi
+
+
+def make_shafts(
+    a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray, b_max: np.ndarray
+) -> Shafts:
+    """Haines-Wallace shafts between boxes A (N, 3) and B (3,) or (N, 3).
+
+    Parameters
+    ----------
+    a_min, a_max : float (N, 3), metres: the first boxes (e.g. pixel blocks' points)
+    b_min, b_max : float (3,) or (N, 3), metres: the second box(es) (e.g. the light's box)
+
+    Returns
+    -------
+    Shafts of N pairs.
+
+    Raises
+    ------
+    ShaftError
+        Wrong shapes, non-finite corners, or a box with min > max.
+    """
+    a_lo, a_hi = _boxes(a_min, a_max, "box A")
+    b_lo, b_hi = _boxes(b_min, b_max, "box B")
+    a_lo, a_hi = np.atleast_2d(a_lo), np.atleast_2d(a_hi)
+    n = a_lo.shape[0]
+    b_lo = np.broadcast_to(b_lo, (n, 3))
+    b_hi = np.broadcast_to(b_hi, (n, 3))
+    ext_a = (a_lo, a_hi)  # side 0: min faces, side 1: max faces
+    ext_b = (b_lo, b_hi)
+    # Which box alone bounds each face of the union box (neither on a tie)
+    a_owns = (a_lo < b_lo, a_hi > b_hi)
+    b_owns = (b_lo < a_lo, b_hi > a_hi)
+    normal = np.zeros((n, MAX_PLANES, 3))
+    offset = np.zeros((n, MAX_PLANES))
+    slot = 0
+    for i, j in AXIS_PAIRS:
+        for si in (0, 1):
+            for sj in (0, 1):
+                # A plane joins the edges (face i of one box, face j of the other)
+                need = (a_owns[si][:, i] & b_owns[sj][:, j]) | (b_owns[si][:, i] & a_owns[sj][:, j])
+                p_i, p_j = ext_a[si][:, i], ext_a[sj][:, j]
+                dx = ext_b[si][:, i] - p_i
+                dy = ext_b[sj][:, j] - p_j
+                ni, nj = dy, -dx
+                # Orient it outward: towards the corner's side on both axes
+                flip = ni * (2 * si - 1) + nj * (2 * sj - 1) < 0
+                ni = np.where(flip, -ni, ni)
+                nj = np.where(flip, -nj, nj)
+                length = np.hypot(ni, nj)
+                need &= length > 0
+                scale = np.divide(1.0, length, out=np.zeros(n), where=need)
+                normal[:, slot, i] = ni * scale
+                normal[:, slot, j] = nj * scale
+                offset[:, slot] = (ni * p_i + nj * p_j) * scale
+                slot += 1
+    return Shafts(np.minimum(a_lo, b_lo), np.maximum(a_hi, b_hi), normal, offset)
+
+
+def _as_box_list(box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = _boxes(box_min, box_max, "object box")
+    return np.atleast_2d(lo), np.atleast_2d(hi)
+
+
+def boxes_outside(shafts: Shafts, box_min: np.ndarray, box_max: np.ndarray) -> np.ndarray:
+    """Which boxes lie wholly outside which shafts.
+
+    Parameters
+    ----------
+    shafts : Shafts (N)
+    box_min, box_max : float (M, 3) or (3,), metres: the boxes tested (e.g. objects' bounds)
+
+    Returns
+    -------
+    bool (N, M): True where box m misses the union box of shaft n or lies wholly on the
+    outer side of one of its planes (so it meets no segment between the shaft's two boxes).
+    """
+    lo, hi = _as_box_list(box_min, box_max)
+    # Outside the union box on some axis
+    out = (lo[None, :, :] > shafts.box_max[:, None, :]).any(axis=2)
+    out |= (hi[None, :, :] < shafts.box_min[:, None, :]).any(axis=2)
+    # Outside a plane: its vertex nearest the inside is outside (the "n-vertex")
+    pos = np.maximum(shafts.normal, 0.0)
+    neg = np.minimum(shafts.normal, 0.0)
+    nearest = np.einsum("npc,mc->nmp", pos, lo) + np.einsum("npc,mc->nmp", neg, hi)
+    out |= (nearest > shafts.offset[:, None, :]).any(axis=2)
+    return out
+
+
+def _all_planes(shafts: Shafts) -> tuple[np.ndarray, np.ndarray]:
+    """The union box's 6 faces and the shaft planes as (N, 6 + MAX_PLANES, 3) and (N, ...)."""
+    n = len(shafts)
+    eye = np.eye(3)
+    box_n = np.concatenate([np.broadcast_to(eye, (n, 3, 3)), np.broadcast_to(-eye, (n, 3, 3))], 1)
+    box_d = np.concatenate([shafts.box_max, -shafts.box_min], axis=1)
+    return (
+        np.concatenate([box_n, shafts.normal], axis=1),
+        np.concatenate([box_d, shafts.offset], axis=1),
+    )
+
+
+def triangles_outside(shafts: Shafts, triangles: np.ndarray) -> np.ndarray:
+    """Which triangles lie wholly outside which shafts (all three corners beyond one plane).
+
+    Parameters
+    ----------
+    shafts : Shafts (N)
+    triangles : float (T, 3, 3), metres, world frame
+
+    Returns
+    -------
+    bool (N, T). Conservative: a triangle that crosses no single plane's outside wholly but
+    still misses the shaft counts as inside.
+    """
+    tri = np.asarray(triangles, dtype=np.float64)
+    if tri.ndim != 3 or tri.shape[1:] != (3, 3):
+        raise ShaftError(f"triangles must be (T, 3, 3), got {tri.shape}")
+    if not np.isfinite(tri).all():
+        raise ShaftError("triangles have non-finite vertices")
+    normal, offset = _all_planes(shafts)
+    n, t = len(shafts), tri.shape[0]
+    out = np.zeros((n, t), bool)
+    corners = [np.ascontiguousarray(tri[:, k].T) for k in range(3)]  # 3 x (3, T)
+    step = max(1, PAIRS_PER_CHUNK // max(t, 1))
+    for s in range(0, n, step):
+        # A triangle is outside a plane when all three corners are: (n, planes, T)
+        nrm, d = normal[s : s + step], offset[s : s + step, :, None]
+        beyond = np.matmul(nrm, corners[0]) > d
+        beyond &= np.matmul(nrm, corners[1]) > d
+        beyond &= np.matmul(nrm, corners[2]) > d
+        out[s : s + step] = beyond.any(axis=1)
+    return out
+
+
+@dataclass(frozen=True)
+class ShaftHierarchy:
+    """The pixel-shaft hierarchy of one view (paper, section 3.2).
+
+    Level 0 holds the leaf blocks of ``block_size`` x ``block_size`` pixels; level k + 1
+    joins 2 x 2 nodes of level k, up to one root. A node's box is the bounding box of its
+    pixels' 3D points (padded by ``pad_m``); nodes without a single valid pixel are empty.
+
+    Attributes
+    ----------
+    shape : (H, W), pixels
+    block_size : int, leaf block edge in pixels
+    light_min, light_max : float64 (3,), the light's box (padded), metres
+    level_min, level_max : tuple of float64 (h_k, w_k, 3): node boxes per level (inf / -inf
+        where empty)
+    points : float64 (H, W, 3), the pixels' points (read only where ``valid``)
+    valid : bool (H, W), pixels that see geometry
+    pad_m : float, padding of every pixel's point into a box, metres
+    """
+
+    shape: tuple[int, int]
+    block_size: int
+    light_min: np.ndarray
+    light_max: np.ndarray
+    level_min: tuple[np.ndarray, ...]
+    level_max: tuple[np.ndarray, ...]
+    points: np.ndarray
+    valid: np.ndarray
+    pad_m: float
+
+    @property
+    def levels(self) -> int:
+        return len(self.level_min)
+
+    @property
+    def nodes(self) -> int:
+        """Non-empty nodes over all levels."""
+        return int(sum((lo[..., 0] <= hi[..., 0]).sum() for lo, hi in self._pairs()))
+
+    def _pairs(self):
+        return zip(self.level_min, self.level_max, strict=True)
+
+    @property
+    def memory_bytes(self) -> int:
+        """Bytes of the node boxes (the pixel points are the Pixel Data Array's)."""
+        return int(sum(a.nbytes + b.nbytes for a, b in self._pairs()))
+
+
+def build_hierarchy(
+    points_in_world: np.ndarray,
+    valid: np.ndarray,
+    light_position: np.ndarray,
+    light_extent: np.ndarray | None,
+    *,
+    block_size: int = 8,
+    pad_m: float = 1e-4,
+) -> ShaftHierarchy:
+    """The pixel-shaft hierarchy over a view's visible points.
+
+    Parameters
+    ----------
+    points_in_world : float (H, W, 3), metres: the point each pixel sees (any value where
+        ``valid`` is False)
+    valid : bool (H, W): pixels that see geometry
+    light_position : float (3,), metres; light_extent : float (3,) box size, metres, or None
+        (a point light)
+    block_size : int >= 1, leaf block edge in pixels
+    pad_m : float >= 0, metres: each point is grown into a box of this half-size (at least
+        the shadow rays' origin offset, so the rays' segments lie in the shafts)
+
+    Returns
+    -------
+    ShaftHierarchy
+
+    Raises
+    ------
+    ShaftError
+        Wrong shapes, non-finite valid points, bad block size or light.
+    """
+    p = np.asarray(points_in_world, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool)
+    if p.ndim != 3 or p.shape[2] != 3 or ok.shape != p.shape[:2]:
+        raise ShaftError(f"points must be (H, W, 3) and valid (H, W), got {p.shape}, {ok.shape}")
+    if not np.isfinite(p[ok]).all():
+        raise ShaftError("points_in_world has NaN or inf at a valid pixel")
+    if int(block_size) < 1:
+        raise ShaftError(f"block_size must be >= 1, got {block_size}")
+    if not (np.isfinite(pad_m) and pad_m >= 0):
+        raise ShaftError(f"pad_m must be a finite distance >= 0 metres, got {pad_m}")
+    centre = np.asarray(light_position, dtype=np.float64).reshape(-1)
+    half = (
+        np.zeros(3)
+        if light_extent is None
+        else 0.5 * np.abs(np.asarray(light_extent, dtype=np.float64).reshape(-1))
+    )
+    if centre.shape != (3,) or half.shape != (3,) or not np.isfinite([*centre, *half]).all():
+        raise ShaftError(f"light position and extent must be finite (3,), got {centre}, {half}")
+    b = int(block_size)
+    H, W = ok.shape
+
+    # Leaf blocks: the padded bounds of their valid points
+    hb, wb = -(-H // b), -(-W // b)
+    lo_px = np.full((hb * b, wb * b, 3), np.inf)
+    hi_px = np.full((hb * b, wb * b, 3), -np.inf)
+    lo_px[:H, :W] = np.where(ok[..., None], p - pad_m, np.inf)
+    hi_px[:H, :W] = np.where(ok[..., None], p + pad_m, -np.inf)
+    lo = lo_px.reshape(hb, b, wb, b, 3).min(axis=(1, 3))
+    hi = hi_px.reshape(hb, b, wb, b, 3).max(axis=(1, 3))
+    level_min, level_max = [lo], [hi]
+
+    # Join 2 x 2 nodes up to the root
+    while lo.shape[0] > 1 or lo.shape[1] > 1:
+        h2, w2 = -(-lo.shape[0] // 2), -(-lo.shape[1] // 2)
+        lo_pad = np.full((2 * h2, 2 * w2, 3), np.inf)
+        hi_pad = np.full((2 * h2, 2 * w2, 3), -np.inf)
+        lo_pad[: lo.shape[0], : lo.shape[1]] = lo
+        hi_pad[: hi.shape[0], : hi.shape[1]] = hi
+        lo = lo_pad.reshape(h2, 2, w2, 2, 3).min(axis=(1, 3))
+        hi = hi_pad.reshape(h2, 2, w2, 2, 3).max(axis=(1, 3))
+        level_min.append(lo)
+        level_max.append(hi)
+    return ShaftHierarchy(
+        shape=(H, W),
+        block_size=b,
+        light_min=centre - half - pad_m,
+        light_max=centre + half + pad_m,
+        level_min=tuple(level_min),
+        level_max=tuple(level_max),
+        points=p,
+        valid=ok,
+        pad_m=float(pad_m),
+    )
+
+
+@dataclass(frozen=True)
+class ShaftQuery:
+    """The answer of :func:`query_hierarchy`.
+
+    Attributes
+    ----------
+    mask : bool (H, W): pixels whose direct light the objects may change
+    shafts_tested : int: box tests of node (and pixel) shafts
+    triangle_tests : int: shaft-triangle tests
+    tested_per_level : tuple of int, root first; the last entry is the pixel level
+    leaf_blocks : int: leaf blocks the objects' geometry meets
+    seconds : float
+    fallback : bool: culling stopped early (most of the image may change)
+    """
+
+    mask: np.ndarray
+    shafts_tested: int
+    triangle_tests: int
+    tested_per_level: tuple[int, ...]
+    leaf_blocks: int
+    seconds: float
+    fallback: bool = False
+
+    @property
+    def pixels(self) -> int:
+        return int(self.mask.sum())
+
+
+def _node_pixels(hierarchy: ShaftHierarchy, k: int, rows: np.ndarray, cols: np.ndarray) -> int:
+    """Valid pixels under nodes (rows, cols) of level k."""
+    size = hierarchy.block_size << k
+    counts = np.add.reduceat(
+        np.add.reduceat(hierarchy.valid, np.arange(0, hierarchy.shape[0], size), axis=0),
+        np.arange(0, hierarchy.shape[1], size),
+        axis=1,
+    )
+    return int(counts[rows, cols].sum())
+
+
+def _children(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]):
+    """The (up to 4) children of nodes (rows, cols) in a level of ``shape``."""
+    r = (2 * rows[:, None] + np.array([0, 0, 1, 1])).ravel()
+    c = (2 * cols[:, None] + np.array([0, 1, 0, 1])).ravel()
+    keep = (r < shape[0]) & (c < shape[1])
+    return r[keep], c[keep]
+
+
+def _object_list(object_min, object_max, triangles):
+    """Boxes (M, 3) x 2 and a list of M triangle arrays (T_m, 3, 3) or None."""
+    lo, hi = _as_box_list(object_min, object_max)
+    if triangles is None:
+        return lo, hi, None
+    tris = (
+        [triangles]
+        if isinstance(triangles, np.ndarray) and np.ndim(triangles) == 3
+        else list(triangles)
+    )
+    if len(tris) != lo.shape[0]:
+        raise ShaftError(f"{len(tris)} triangle arrays for {lo.shape[0]} object boxes")
+    out = []
+    for m, t in enumerate(tris):
+        t = np.asarray(t, dtype=np.float64)
+        if t.ndim != 3 or t.shape[1:] != (3, 3) or not np.isfinite(t).all():
+            raise ShaftError(f"triangles of object {m} must be finite (T, 3, 3), got {t.shape}")
+        out.append(t)
+    return lo, hi, out
+
+
+def query_hierarchy(
+    hierarchy: ShaftHierarchy,
+    object_min: np.ndarray,
+    object_max: np.ndarray,
+    triangles: np.ndarray | list[np.ndarray] | None = None,
+    *,
+    per_pixel: bool = True,
+    max_fraction: float = 1.0,
+    spheres: tuple[np.ndarray, np.ndarray] | None = None,
+) -> ShaftQuery:
+    """The pixels whose direct light inserted objects may change.
+
+    Walks the hierarchy from the root: a node whose shaft no object box meets is dropped with
+    its whole block (one test); the others pass their children on. At the leaves the objects'
+    triangles (if given) are tested too, and with ``per_pixel`` every pixel of a surviving leaf
+    is tested with its own point-to-light shaft against the bounds of the triangles that met
+    the leaf's shaft (clipped to it).
+
+    Parameters
+    ----------
+    hierarchy : ShaftHierarchy
+    object_min, object_max : float (M, 3) or (3,), metres: world bounding boxes of M objects
+    triangles : None, or object m's triangles in world (T_m, 3, 3) metres, as a list of M
+        arrays (one array for M = 1)
+    per_pixel : bool: refine leaves to single pixels
+    spheres : optional (centres (M, 3), radii (M,)), metres: spheres bounding the objects;
+        a pixel must also have its segment to the light's centre within radius + the light
+        box's half-diagonal of a centre (conservative, and tight for round objects)
+    max_fraction : float: when the blocks still in play (of at most ``FALLBACK_LEVEL``)
+        hold more than this share of the valid pixels, culling stops there and their valid
+        pixels are returned (``fallback``): finer tests could no longer save what they cost
+
+    Returns
+    -------
+    ShaftQuery. Never misses a pixel whose segment to a point of the light's box meets the
+    objects (the shafts are conservative).
+
+    Raises
+    ------
+    ShaftError
+        Bad boxes (min > max, NaN) or triangles, or as many triangle arrays as boxes.
+    """
+    t0 = time.perf_counter()
+    lo_obj, hi_obj, tris = _object_list(object_min, object_max, triangles)
+    n_obj = lo_obj.shape[0]
+    H, W = hierarchy.shape
+    b = hierarchy.block_size
+    tested: list[int] = []
+    tri_tests = 0
+    rows = np.zeros(1, np.int64)
+    cols = np.zeros(1, np.int64)
+    n_valid = int(np.count_nonzero(hierarchy.valid))
+    for k in range(hierarchy.levels - 1, -1, -1):
+        lo = hierarchy.level_min[k][rows, cols]
+        hi = hierarchy.level_max[k][rows, cols]
+        live = lo[:, 0] <= hi[:, 0]
+        rows, cols, lo, hi = rows[live], cols[live], lo[live], hi[live]
+        shafts = make_shafts(lo, hi, hierarchy.light_min, hierarchy.light_max)
+        passed = ~boxes_outside(shafts, lo_obj, hi_obj)  # (nodes, objects)
+        tested.append(int(rows.size))
+        hit = passed.any(axis=1)
+        rows, cols, passed = rows[hit], cols[hit], passed[hit]
+        if k <= FALLBACK_LEVEL and rows.size * (b << k) ** 2 > max_fraction * n_valid:
+            # Most of the image may change: culling further would cost more than it saves
+            area = _node_pixels(hierarchy, k, rows, cols)
+            if area > max_fraction * n_valid:
+                size = b << k
+                mask = np.zeros((H, W), bool)
+                for r, c in zip(rows, cols, strict=True):
+                    mask[r * size : (r + 1) * size, c * size : (c + 1) * size] = True
+                return ShaftQuery(
+                    mask=mask & hierarchy.valid,
+                    shafts_tested=int(sum(tested)),
+                    triangle_tests=0,
+                    tested_per_level=tuple(tested),
+                    leaf_blocks=0,
+                    seconds=time.perf_counter() - t0,
+                    fallback=True,
+                )
+        if k > 0:
+            rows, cols = _children(rows, cols, hierarchy.level_min[k - 1].shape[:2])
+    leaf_shafts = shafts.take(hit)
+
+    # Leaves: each object's part inside each leaf's shaft, bounded (by its triangles if given)
+    n_leaf = rows.size
+    clip_lo = np.full((n_leaf, n_obj, 3), np.inf)
+    clip_hi = np.full((n_leaf, n_obj, 3), -np.inf)
+    for m in range(n_obj):
+        sel = np.flatnonzero(passed[:, m])
+        if sel.size == 0:
+            continue
+        if tris is None:
+            lo_m = np.broadcast_to(lo_obj[m], (sel.size, 3))
+            hi_m = np.broadcast_to(hi_obj[m], (sel.size, 3))
+        else:
+            sub = leaf_shafts.take(sel)
+            inside = ~triangles_outside(sub, tris[m])  # (sel, T_m)
+            tri_tests += inside.size
+            t_lo, t_hi = tris[m].min(axis=1), tris[m].max(axis=1)
+            lo_m = np.where(inside[:, :, None], t_lo[None], np.inf).min(axis=1)
+            hi_m = np.where(inside[:, :, None], t_hi[None], -np.inf).max(axis=1)
+        clip_lo[sel, m] = np.maximum(lo_m, leaf_shafts.box_min[sel])
+        clip_hi[sel, m] = np.minimum(hi_m, leaf_shafts.box_max[sel])
+    nonempty = (clip_lo <= clip_hi).all(axis=2)  # (leaves, objects)
+    keep = nonempty.any(axis=1)
+    rows, cols = rows[keep], cols[keep]
+    clip_lo, clip_hi, nonempty = clip_lo[keep], clip_hi[keep], nonempty[keep]
+    mask = np.zeros((H, W), bool)
+    leaf_blocks = int(rows.size)
+    if rows.size and not per_pixel:
+        for r, c in zip(rows, cols, strict=True):
+            mask[r * b : (r + 1) * b, c * b : (c + 1) * b] = True
+        mask &= hierarchy.valid
+    elif rows.size:
+        # Single pixels of the surviving leaves, each with its own shaft to the light
+        dv, du = np.divmod(np.arange(b * b), b)
+        pv = (rows[:, None] * b + dv[None]).ravel()
+        pu = (cols[:, None] * b + du[None]).ravel()
+        leaf = np.repeat(np.arange(rows.size), b * b)
+        keep = (pv < H) & (pu < W)
+        pv, pu, leaf = pv[keep], pu[keep], leaf[keep]
+        keep = hierarchy.valid[pv, pu]
+        pv, pu, leaf = pv[keep], pu[keep], leaf[keep]
+        x = np.asarray(hierarchy.points[pv, pu], dtype=np.float64)
+        hit = np.zeros(pv.size, bool)
+        for m in range(n_obj):
+            sel = np.flatnonzero(nonempty[leaf, m] & ~hit)
+            if sel.size == 0:
+                continue
+            tested.append(int(sel.size))
+            inside = _segment_meets_box(
+                x[sel], clip_lo[leaf[sel], m], clip_hi[leaf[sel], m], hierarchy
+            )
+            if spheres is not None:
+                inside &= _sphere_meets_shaft(x[sel], spheres[0][m], spheres[1][m], hierarchy)
+            hit[sel] = inside
+        mask[pv[hit], pu[hit]] = True
+    seconds = time.perf_counter() - t0
+    result = ShaftQuery(
+        mask=mask,
+        shafts_tested=int(sum(tested)),
+        triangle_tests=int(tri_tests),
+        tested_per_level=tuple(tested),
+        leaf_blocks=leaf_blocks,
+        seconds=seconds,
+    )
+    logger.debug(
+        "shaft query: %d shafts tested, %d leaf blocks, %d pixels, %.1f ms",
+        result.shafts_tested,
+        leaf_blocks,
+        result.pixels,
+        1e3 * seconds,
+    )
+    return result
+
+
+def _segment_meets_box(points, lo, hi, hierarchy: ShaftHierarchy) -> np.ndarray:
+    """bool (N,): the box (lo, hi) (N, 3) may meet the hull of each point and the light's box.
+
+    A point of that hull is p + t (l - p) with l in the light's box, i.e. within t x (the
+    box's half-size) of the segment from p to the box's centre, per axis: so the hull meets
+    the box only if that segment meets the box grown by the light's half-size (and the
+    points' padding). A slab test per point (a pixel's shaft, conservatively, in ~20 passes).
+    """
+    lc = 0.5 * (hierarchy.light_min + hierarchy.light_max)
+    grow = 0.5 * (hierarchy.light_max - hierarchy.light_min) + hierarchy.pad_m
+    d = lc - points
+    lo_g, hi_g = lo - grow - points, hi + grow - points
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = lo_g / d, hi_g / d
+    flat = np.abs(d) < 1e-300  # the segment is parallel to this slab: inside it or not
+    t_near = np.where(
+        flat, np.where((lo_g <= 0) & (hi_g >= 0), -np.inf, np.inf), np.minimum(t0, t1)
+    )
+    t_far = np.where(flat, np.where((lo_g <= 0) & (hi_g >= 0), np.inf, -np.inf), np.maximum(t0, t1))
+    enter = np.maximum(t_near.max(axis=1), 0.0)
+    leave = np.minimum(t_far.min(axis=1), 1.0)
+    return (enter <= leave) & (lo[:, 0] <= hi[:, 0])
+
+
+def _sphere_meets_shaft(points, centre, radius, hierarchy: ShaftHierarchy) -> np.ndarray:
+    """bool (N,): the sphere may meet the hull of each point (padded) and the light's box.
+
+    A point of that hull is within t x h of the segment from the point to the box's centre
+    (h: the box's half-diagonal, t in [0, 1] along the segment), so the sphere can meet it
+    only if its centre lies within radius + h + pad of that segment.
+    """
+    lc = 0.5 * (hierarchy.light_min + hierarchy.light_max)
+    h = 0.5 * float(np.linalg.norm(hierarchy.light_max - hierarchy.light_min))
+    d = lc - points
+    length2 = np.einsum("ij,ij->i", d, d)
+    t = np.clip(
+        np.einsum("ij,ij->i", np.asarray(centre) - points, d) / np.maximum(length2, 1e-300),
+        0.0,
+        1.0,
+    )
+    closest = points + t[:, None] * d
+    gap = np.linalg.norm(closest - centre, axis=1)
+    return gap <= radius + h + 2.0 * hierarchy.pad_m
