@@ -109,11 +109,14 @@ def radiosity_cache(mesh, scene, light, intensity, rho_poly) -> SceneRadiosity:
 
 
 def timed(fn, repeats: int = 1):
+    """(seconds, result) of the fastest of ``repeats`` calls."""
     best, out = np.inf, None
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
+        result = fn()
+        seconds = time.perf_counter() - t0
+        if seconds < best:
+            best, out = seconds, result
     return best, out
 
 

@@ -57,7 +57,9 @@ class InsertParams(StageParams):
     oracle_rel_stderr: float = Field(
         0.02, gt=0, lt=1, description="the oracle stops at this relative standard error"
     )
-    object_rays: int = Field(64, ge=1, le=4096, description="shadow rays per object pixel")
+    object_rays: int = Field(
+        64, ge=1, le=4096, description="rays per object triangle for its form factors"
+    )
     gather_rays: int = Field(16, ge=1, le=1024, description="gather rays for changed indirect")
     change_threshold: float = Field(
         3e-3, ge=0, lt=1, description="relative change below which a pixel stays the photo"
