@@ -83,6 +83,17 @@ def resolve_params(
     return out
 
 
+def stage_params(
+    specs: Mapping[str, StageSpec],
+    overrides: Mapping[str, Mapping[str, Any]],
+    config: Path | None = None,
+) -> dict[str, StageParams]:
+    """Every stage's parameters: the config file's defaults (for the stages present) under
+    the overrides; an unknown stage or parameter in the overrides is an error."""
+    defaults = {k: v for k, v in load_config(config).items() if k in specs}
+    return resolve_params(specs, merge(defaults, overrides))
+
+
 def describe_params(specs: Mapping[str, StageSpec]) -> list[dict[str, Any]]:
     """Every stage parameter with type, default, range and help (for /v1/options)."""
     rows = []

@@ -57,9 +57,7 @@ def prepare(
 ) -> Prepared:
     """Store the bundle's sources and resolve every stage's parameters."""
     specs = plugin_stages(plugins)
-    defaults = {k: v for k, v in params_mod.load_config(config).items() if k in specs}
-    values = params_mod.merge(defaults, overrides or {})
-    resolved = params_mod.resolve_params(specs, values)
+    resolved = params_mod.stage_params(specs, overrides or {}, config)
     sources = put_sources(store, bundle)
     facts = SceneFacts(frozenset(sources), bundle.manifest.model_dump(mode="json"))
     runner = DagRunner(store, specs, resolved, plugins=plugins, on_event=on_event)
@@ -239,9 +237,7 @@ def render_run(
     store = ArtifactStore(meta["store"])
     plugins = tuple(meta.get("plugins", DEFAULT_PLUGINS))
     specs = plugin_stages(plugins)
-    defaults = {k: v for k, v in params_mod.load_config().items() if k in specs}
-    values = params_mod.merge(defaults, meta.get("overrides", {}))
-    resolved = params_mod.resolve_params(specs, values)
+    resolved = params_mod.stage_params(specs, meta.get("overrides", {}))
     sources = {k: v for k, v in meta["sources"].items() if not k.startswith("render.")}
     sources.update(render_sources(store, render, placement.parent))
     manifest = dict(meta["manifest"])

@@ -37,8 +37,7 @@ def resolve_overrides(
     try:
         overrides = params_mod.merge(params, params_mod.parse_overrides(items))
         specs = plugin_stages(state.settings.plugins)
-        defaults = {k: v for k, v in params_mod.load_config().items() if k in specs}
-        params_mod.resolve_params(specs, params_mod.merge(defaults, overrides))
+        params_mod.stage_params(specs, overrides)
     except params_mod.ParamError as exc:
         raise param_error(exc) from None
     return overrides
