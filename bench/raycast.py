@@ -1,12 +1,30 @@
-"""Benchmark: rays/second of ``RayCaster.intersect`` vs. a bare single-threaded embreex run.
+"""Benchmark: rays/second of :class:`stages.raycast.RayCaster` against bare single-threaded embreex.
 
-Casts the same 1e6 random rays from inside a closed, finely tessellated room-sized box
-(plus a sphere in it) both ways and prints rays/second and the ratio. Run with
-``.venv/bin/python bench/raycast.py [N_RAYS]``.
+The same rays are cast both ways, side by side in one run (the calls alternate, best of
+``--repeats``), on the example room (``../shared/data/scenes/example-room``):
+
+* primary rays of its camera at 320x240 (the bundle's size) and at 1920x1080 (the same field
+  of view), closest hits (``intersect``);
+* shadow rays from the 1920x1080 hit points to the light (``occluded``, ``tfar`` per ray);
+* 1e6 incoherent rays from random points in a closed, finely tessellated box with a sphere.
+
+Each row prints rays/second of bare ``scene.run`` on one thread (Embree's fast mode and its
+robust mode), of ``RayCaster`` (robust mode, float64 in/out, validation, normalisation,
+``tnear``/``tfar``, split over a thread pool of ``os.cpu_count()`` threads), the ratios and
+the CPU seconds of both (the wrapper's own cost, which machine load does not hide).
+
+The goal ratio is against the bare call in the mode RayCaster uses (robust): the last block
+shows why RayCaster never uses the fast mode, counting the rays aimed exactly at shared edges
+and vertices of a closed box that escape through it.
+
+    .venv/bin/python bench/raycast.py [--repeats 5] [--no-hd]
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import json
 import os
 import sys
 import time
@@ -15,54 +33,205 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
 
 from embreex import mesh_construction, rtcore_scene  # noqa: E402
 
+from stages.cameras import load_cameras  # noqa: E402
+from stages.mesh_io import load_polygon_mesh  # noqa: E402
 from stages.raycast import RayCaster  # noqa: E402
 
-REPEATS = 3
+ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
+RAY_OFFSET_M = 1e-4
 
 
-def best_of(fn) -> float:
-    """Fastest wall time of REPEATS calls, seconds."""
-    times = []
-    for _ in range(REPEATS):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times)
+@dataclasses.dataclass
+class Workload:
+    """One batch of rays: float64 origins, unit directions, tfar (metres), the query."""
+
+    name: str
+    origins: np.ndarray
+    directions: np.ndarray
+    tfar: np.ndarray | float
+    query: str  # "INTERSECT" or "OCCLUDED"
 
 
-def main(n_rays: int = 1_000_000) -> None:
-    rng = np.random.default_rng(0)
+class BareScene:
+    """A bare embreex scene over the same triangles (kept alive with its mesh)."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, robust: bool) -> None:
+        self.scene = rtcore_scene.EmbreeScene(robust=robust)
+        self.mesh = mesh_construction.TriangleMesh(
+            self.scene, vertices.astype(np.float32), faces.astype(np.int32)
+        )
+        probe = np.zeros((1, 3), np.float32)
+        self.scene.run(probe, probe + 1.0)  # commit the BVH outside the timing
+
+    def cast(self, o32: np.ndarray, d32: np.ndarray, tfar32: np.ndarray, query: str) -> None:
+        dists = tfar32.copy()  # embreex writes into it
+        if query == "OCCLUDED":
+            self.scene.run(o32, d32, dists=dists, query="OCCLUDED")
+        else:
+            self.scene.run(o32, d32, dists=dists, output=1)
+
+
+def timed(fn) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of this process) of one call."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - w0, time.process_time() - c0
+
+
+def side_by_side(fns: dict, repeats: int) -> dict[str, tuple[float, float]]:
+    """Best wall and CPU seconds of each function, the calls alternating repeat by repeat."""
+    best = {k: (np.inf, np.inf) for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            w, c = timed(fn)
+            best[k] = (min(best[k][0], w), min(best[k][1], c))
+    return best
+
+
+def room_workloads(hd: bool) -> tuple[np.ndarray, np.ndarray, list[Workload]]:
+    """The example room's triangles and its primary and shadow rays."""
+    bundle = ROOM / "bundle"
+    mesh = load_polygon_mesh(bundle / "geometry" / "scene.obj")
+    cam = load_cameras(bundle / "cameras")["view0"]
+    light = np.asarray(json.loads((ROOM / "truth.json").read_text())["light_position"], float)
+    caster = RayCaster(mesh.vertices, mesh.faces)
+    sizes = [(cam.width, cam.height)] + ([(1920, 1080)] if hd else [])
+    loads = []
+    for width, height in sizes:
+        sx, sy = width / cam.width, height / cam.height
+        fx, fy, cx, cy = (float(p) for p in cam.params[:4])
+        scaled = dataclasses.replace(
+            cam, width=width, height=height, params=np.array([fx * sx, fy * sy, cx * sx, cy * sy])
+        )
+        o, d = scaled.pixel_rays(scaled.pixel_centers())
+        loads.append(Workload(f"primary {width}x{height}", o, d, np.inf, "INTERSECT"))
+    hits = caster.intersect(o, d)
+    points = o[hits.hit] + hits.t[hits.hit, None].astype(float) * d[hits.hit]
+    normals = caster.face_normals[hits.prim_id[hits.hit]]
+    to_light = light - points
+    normals = np.where((np.einsum("ij,ij->i", normals, to_light) < 0)[:, None], -normals, normals)
+    so = points + RAY_OFFSET_M * normals
+    seg = light - so
+    dist = np.linalg.norm(seg, axis=1)
+    loads.append(
+        Workload(
+            f"shadow rays of {width}x{height}",
+            so,
+            seg / dist[:, None],
+            dist - RAY_OFFSET_M,
+            "OCCLUDED",
+        )
+    )
+    return mesh.vertices, mesh.faces, loads
+
+
+def box_scene() -> tuple[np.ndarray, np.ndarray, trimesh.Trimesh]:
     room = trimesh.creation.box(extents=(4.0, 3.0, 2.5)).subdivide().subdivide().subdivide()
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
     mesh = trimesh.util.concatenate([room, sphere])
-    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    return np.asarray(mesh.vertices), np.asarray(mesh.faces), room
+
+
+def box_workload(n_rays: int) -> Workload:
+    rng = np.random.default_rng(0)
     origins = rng.uniform(-1.0, 1.0, (n_rays, 3)) * np.array([1.9, 1.4, 1.2])
     directions = rng.normal(size=(n_rays, 3))
     directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    return Workload(f"incoherent, box ({n_rays:.0e})", origins, directions, np.inf, "INTERSECT")
 
+
+def compare(vertices: np.ndarray, faces: np.ndarray, loads: list[Workload], repeats: int) -> None:
     caster = RayCaster(vertices, faces)
-    o32, d32 = origins.astype(np.float32), directions.astype(np.float32)
-    bare = {}
+    fast, robust = BareScene(vertices, faces, False), BareScene(vertices, faces, True)
+    for w in loads:
+        compare_one(w, caster, fast, robust, repeats)
+
+
+def compare_one(
+    w: Workload, caster: RayCaster, fast: BareScene, robust: BareScene, repeats: int
+) -> None:
+    """One row: the workload's rays cast bare (both modes) and by RayCaster, alternating."""
+    n = len(w.origins)
+    o32, d32 = w.origins.astype(np.float32), w.directions.astype(np.float32)
+    tfar32 = np.broadcast_to(np.float32(w.tfar), (n,)).astype(np.float32)
+    ours = caster.occluded if w.query == "OCCLUDED" else caster.intersect
+    best = side_by_side(
+        {
+            "fast": lambda: fast.cast(o32, d32, tfar32, w.query),
+            "robust": lambda: robust.cast(o32, d32, tfar32, w.query),
+            "ours": lambda: ours(w.origins, w.directions, 0.0, w.tfar),
+        },
+        repeats,
+    )
+    (wf, _), (wr, cr), (wo, co) = best["fast"], best["robust"], best["ours"]
+    print(
+        f"{w.name:32s} {n:>9d} {n / wf / 1e6:8.2f} {n / wr / 1e6:8.2f} {n / wo / 1e6:8.2f}"
+        f" {wr / wo:9.2f} {wf / wo:8.2f}   {1e3 * cr:7.1f} {1e3 * co:7.1f}",
+        flush=True,
+    )
+
+
+def leak_check(room: trimesh.Trimesh, n_rays: int = 1_000_000) -> None:
+    """Rays from inside a closed box aimed exactly at its shared edges and vertices."""
+    rng = np.random.default_rng(1)
+    v, f = np.asarray(room.vertices), np.asarray(room.faces)
+    edges = room.edges_unique[rng.integers(0, len(room.edges_unique), n_rays)]
+    w = rng.uniform(0.0, 1.0, (n_rays, 1))
+    targets = np.vstack(
+        [v[edges[:, 0]] * (1 - w) + v[edges[:, 1]] * w, v[rng.integers(0, len(v), n_rays // 4)]]
+    )
+    origins = rng.uniform(-1.0, 1.0, (len(targets), 3)) * np.array([1.9, 1.4, 1.2])
+    d = targets - origins
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o32, d32 = origins.astype(np.float32), d.astype(np.float32)
+    print(f"\nrays aimed at shared edges ({n_rays}) and vertices ({n_rays // 4}) of a closed box:")
     for robust in (False, True):
-        scene = rtcore_scene.EmbreeScene(robust=robust)
-        keep = mesh_construction.TriangleMesh(  # noqa: F841 (the scene references it)
-            scene, vertices.astype(np.float32), faces.astype(np.int32)
+        bare = BareScene(v, f, robust)
+        miss = bare.scene.run(o32, d32, output=1)["primID"] < 0
+        mode = "robust" if robust else "fast  "
+        print(
+            f"  bare embreex {mode}: {int(miss[:n_rays].sum()):7d} through edges, "
+            f"{int(miss[n_rays:].sum()):6d} through vertices"
         )
-        scene.run(o32[:1], d32[:1])  # commit the BVH outside the timing
-        bare[robust] = best_of(lambda scene=scene: scene.run(o32, d32, output=1))
-    t_bare = bare[False]
-    t_ours = best_of(lambda: caster.intersect(origins, directions))
-    print(f"{len(faces)} triangles, {n_rays} rays, {os.cpu_count()} cpus, best of {REPEATS}")
-    print(f"bare embreex scene.run (1 thread): {n_rays / t_bare:12.0f} rays/s")
-    print(f"  same, robust=True (1 thread):    {n_rays / bare[True]:12.0f} rays/s")
-    print(f"RayCaster.intersect (thread pool): {n_rays / t_ours:12.0f} rays/s")
-    print(f"ratio RayCaster / bare:            {t_bare / t_ours:12.2f}")
-    print("(RayCaster also validates, normalises, uses Embree's robust mode and float64 I/O)")
+    miss = ~RayCaster(v, f).intersect(origins, d).hit
+    print(
+        f"  RayCaster (robust):  {int(miss[:n_rays].sum()):7d} through edges, "
+        f"{int(miss[n_rays:].sum()):6d} through vertices"
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--no-hd", action="store_true", help="skip the 1920x1080 rays")
+    parser.add_argument("--box-rays", type=float, default=1e6)
+    args = parser.parse_args()
+    print(
+        f"{os.cpu_count()} cpus; best of {args.repeats}, calls alternating; Mrays/s; "
+        "ratio = bare 1-thread seconds / RayCaster seconds; CPU ms of all threads"
+    )
+    print(
+        f"{'rays':32s} {'n':>9s} {'bare':>8s} {'bare':>8s} {'RayCast':>8s}"
+        f" {'vs robust':>9s} {'vs fast':>8s}   {'CPU ms':>7s} {'CPU ms':>7s}"
+    )
+    print(
+        f"{'':32s} {'':>9s} {'fast':>8s} {'robust':>8s} {'(pool)':>8s}"
+        f" {'(goal)':>9s} {'':>8s}   {'robust':>7s} {'ours':>7s}"
+    )
+    if (ROOM / "truth.json").is_file():
+        vertices, faces, loads = room_workloads(not args.no_hd)
+        compare(vertices, faces, loads, args.repeats)
+    else:
+        print(f"(example room not found at {ROOM}: its rows are skipped)")
+    vertices, faces, room = box_scene()
+    compare(vertices, faces, [box_workload(int(args.box_rays))], args.repeats)
+    leak_check(room)
 
 
 if __name__ == "__main__":
-    main(int(float(sys.argv[1])) if len(sys.argv) > 1 else 1_000_000)
+    main()

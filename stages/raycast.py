@@ -181,6 +181,31 @@ def _unit_chunk(
     return o, d / length[:, None]
 
 
+def _rays32_chunk(
+    origins: np.ndarray, directions: np.ndarray, sl: slice
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float32 origins and unit directions of one chunk, as Embree takes them.
+
+    One converting copy of each array, the normalisation in place. Rays whose float32 form
+    is not usable (non-finite, zero or overflowing length) go through the float64 checks of
+    :func:`_unit_chunk`, which raise with the ray's global index.
+    """
+    o = np.array(origins[sl], dtype=np.float32, order="C")
+    d = np.array(directions[sl], dtype=np.float32, order="C")
+    length2 = np.einsum("ij,ij->i", d, d)
+    if o.shape[0] and not (
+        np.isfinite(o.sum()) and length2.min() > _MIN_LENGTH2_F32 and length2.max() < np.inf
+    ):
+        o64, unit64 = _unit_chunk(origins, directions, sl)
+        return o64.astype(np.float32), unit64.astype(np.float32)
+    d /= np.sqrt(length2)[:, None]
+    return o, d
+
+
+_MIN_LENGTH2_F32 = 1e-30
+"""Squared float32 direction lengths at or below this take the float64 path."""
+
+
 def _at(bound: np.ndarray, sl: slice) -> np.ndarray:
     """The chunk of a bound that may be a scalar."""
     return bound[sl] if bound.ndim else bound
@@ -278,42 +303,54 @@ class RayCaster:
         self,
         o: np.ndarray,
         d: np.ndarray,
-        tnear: np.ndarray,
-        tfar: np.ndarray,
+        tnear: float | np.ndarray,
+        tfar: float | np.ndarray,
         query: Literal["INTERSECT", "OCCLUDED"],
     ) -> tuple[np.ndarray, ...]:
         """Cast one chunk serially.
 
-        ``o``, ``d`` (n, 3) float64 in this caster's frame, ``d`` of any non-zero length;
-        ``tnear``, ``tfar`` scalar or (n,) in units of ``d``'s length. Returns
-        ``(t float32, prim_id int64, u float32, v float32)`` for ``INTERSECT`` (t = inf,
-        prim_id = -1, u = v = 0 on a miss) or ``(blocked bool,)`` for ``OCCLUDED``.
+        ``o``, ``d`` (n, 3) float32 C-contiguous in this caster's frame, ``d`` of any
+        non-zero length; ``tnear``, ``tfar`` scalar or (n,) in units of ``d``'s length.
+        Returns ``(t float32, prim_id int32, u float32, v float32)`` for ``INTERSECT``
+        (t = inf, prim_id = -1, u = v = 0 on a miss) or ``(blocked bool,)`` for
+        ``OCCLUDED``.
         """
         n = o.shape[0]
-        tfar = np.broadcast_to(tfar, (n,))
-        # embreex has no tnear: start the ray at tnear and shift its distance back
-        if np.any(tnear > 0):
-            o = o + np.broadcast_to(tnear, (n,))[:, None] * d
-            tfar = tfar - tnear
-        # A ray with tfar < tnear is empty: cast it with tfar 0 and discard what it finds.
-        empty = tfar < 0
+        shifted = np.any(tnear > 0)
         # embreex writes the hit distances into `dists`: give it an array of its own.
-        dists = np.where(empty, 0.0, tfar).astype(np.float32)
-        o32 = np.ascontiguousarray(o, dtype=np.float32)
-        d32 = np.ascontiguousarray(d, dtype=np.float32)
+        dists = np.empty(n, dtype=np.float32)
+        dists[:] = tfar
+        empty = None
+        if shifted:
+            # embreex has no tnear: start the ray at tnear and shift its distance back
+            tnear32 = np.asarray(tnear, dtype=np.float32)
+            o = o + (tnear32[:, None] if tnear32.ndim else tnear32) * d
+            dists -= tnear32
+        if shifted or np.ndim(tfar):
+            # A ray with tfar < tnear is empty: cast it with tfar 0, discard what it finds.
+            empty = dists < 0
+            if empty.any():
+                dists[empty] = 0.0
+            else:
+                empty = None
         if query == "OCCLUDED":
-            out = self._scene.run(o32, d32, dists=dists, query="OCCLUDED")
-            return ((out == 0) & ~empty,)
-        out = self._scene.run(o32, d32, dists=dists, output=1)
-        prim = out["primID"].astype(np.int64)
-        prim[empty] = -1
-        miss = prim < 0
-        t = out["tfar"]
-        if np.any(tnear > 0):
-            t = t + np.asarray(tnear, dtype=np.float32)
-        t = np.where(miss, np.float32(np.inf), t)
-        u = np.where(miss, np.float32(0.0), out["u"])
-        v = np.where(miss, np.float32(0.0), out["v"])
+            out = self._scene.run(o, d, dists=dists, query="OCCLUDED")
+            blocked = out == 0
+            if empty is not None:
+                blocked &= ~empty
+            return (blocked,)
+        out = self._scene.run(o, d, dists=dists, output=1)
+        prim, t, u, v = out["primID"], out["tfar"], out["u"], out["v"]
+        if empty is not None:
+            prim[empty] = -1
+        if shifted:
+            t += tnear32
+        miss = np.flatnonzero(prim < 0)
+        if miss.size:
+            prim[miss] = -1
+            t[miss] = np.inf
+            u[miss] = 0.0
+            v[miss] = 0.0
         return t, prim, u, v
 
     def intersect(
@@ -343,12 +380,12 @@ class RayCaster:
         hits = _empty_hits(o.shape[0])
 
         def job(sl: slice) -> None:
-            o_c, d_c = _unit_chunk(o, d, sl)
+            o_c, d_c = _rays32_chunk(o, d, sl)
             t, prim, u, v = self._cast_chunk(o_c, d_c, _at(tn, sl), _at(tf, sl), "INTERSECT")
             hits.t[sl], hits.prim_id[sl], hits.u[sl], hits.v[sl] = t, prim, u, v
+            hits.geom_id[sl] = np.minimum(prim, 0)
 
         _parallel_chunks(job, o.shape[0])
-        hits.geom_id[:] = np.where(hits.prim_id >= 0, 0, -1)
         return hits
 
     def occluded(
@@ -363,7 +400,7 @@ class RayCaster:
         blocked = np.zeros(o.shape[0], dtype=bool)
 
         def job(sl: slice) -> None:
-            o_c, d_c = _unit_chunk(o, d, sl)
+            o_c, d_c = _rays32_chunk(o, d, sl)
             blocked[sl] = self._cast_chunk(o_c, d_c, _at(tn, sl), _at(tf, sl), "OCCLUDED")[0]
 
         _parallel_chunks(job, o.shape[0])
@@ -426,9 +463,10 @@ class CompositeCaster:
         return f"CompositeCaster({self.scene!r}, {len(self.objects)} objects)"
 
     def _object_rays(self, k: int, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, ...]:
-        """World rays in object k's frame (directions not renormalised: t is kept)."""
+        """World rays in object k's frame, float32 (directions not renormalised: t is kept)."""
         m = self.objects[k].object_from_world
-        return o @ m[:3, :3].T + m[:3, 3], d @ m[:3, :3].T
+        o_k = (o @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
+        return o_k, (d @ m[:3, :3].T).astype(np.float32)
 
     def intersect(
         self,
@@ -442,7 +480,7 @@ class CompositeCaster:
         hits = _empty_hits(o.shape[0])
 
         def job(sl: slice) -> None:
-            o_c, d_c = _unit_chunk(o, d, sl)
+            o_c, d_c = _rays32_chunk(o, d, sl)
             tn_c, tf_c = _at(tn, sl), _at(tf, sl)
             t, prim, u, v = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT")
             geom = np.where(prim >= 0, 0, -1)
@@ -475,7 +513,7 @@ class CompositeCaster:
         blocked = np.zeros(o.shape[0], dtype=bool)
 
         def job(sl: slice) -> None:
-            o_c, d_c = _unit_chunk(o, d, sl)
+            o_c, d_c = _rays32_chunk(o, d, sl)
             tn_c = np.broadcast_to(_at(tn, sl), (o_c.shape[0],))
             tf_c = np.broadcast_to(_at(tf, sl), (o_c.shape[0],))
             b = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]

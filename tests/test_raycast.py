@@ -103,6 +103,29 @@ def test_t_is_metres_along_unit_direction():
     np.testing.assert_array_equal(hits.geom_id, [0, 0])
 
 
+def test_dtype_and_direction_scale_do_not_change_hits():
+    """float32 input, and directions whose float32 squares under- or overflow, cast alike."""
+    rng = np.random.default_rng(21)
+    vertices, faces = closed_box()
+    caster = RayCaster(vertices, faces)
+    origins = rng.uniform(-1.0, 1.0, (3 * PARALLEL_MIN_RAYS, 3))
+    unit = rng.normal(size=origins.shape)
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    ref = caster.intersect(origins, unit)
+    tfar = np.where(rng.uniform(size=len(origins)) < 0.5, 0.5, np.inf)
+    ref_blocked = caster.occluded(origins, unit, 0.0, tfar)
+    for o, d in (
+        (origins.astype(np.float32), unit.astype(np.float32)),
+        (origins, unit * 1e-25),  # squares underflow float32
+        (origins, unit * 1e25),  # squares overflow float32
+    ):
+        hits = caster.intersect(o, d)
+        np.testing.assert_array_equal(hits.prim_id, ref.prim_id)
+        np.testing.assert_allclose(hits.t, ref.t, rtol=1e-5)
+        np.testing.assert_array_equal(caster.occluded(o, d, 0.0, tfar), ref_blocked)
+    assert 0 < ref_blocked.sum() < len(origins)
+
+
 def test_occluded_agrees_with_intersect():
     rng = np.random.default_rng(13)
     vertices, faces = random_soup(rng)
