@@ -187,11 +187,9 @@ class ProcessPoolExecutor:
     name = "local"
 
     def __init__(self, workers: int = 1, progress: ProgressFn | None = None) -> None:
-        ctx = multiprocessing.get_context("spawn")
-        self._queue = ctx.Queue()
-        self._pool = cf.ProcessPoolExecutor(
-            max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(self._queue,)
-        )
+        self._workers = workers
+        self._queue = multiprocessing.get_context("spawn").Queue()
+        self._pool = self._new_pool()
         self._progress = progress
         self._stop = threading.Event()
         self._drain = threading.Thread(target=self._drain_progress, daemon=True)
@@ -206,16 +204,21 @@ class ProcessPoolExecutor:
             if self._progress is not None:
                 self._progress(stage, fraction, message)
 
+    def _new_pool(self) -> cf.ProcessPoolExecutor:
+        """A pool of ``workers`` spawned processes reporting progress to our queue."""
+        return cf.ProcessPoolExecutor(
+            max_workers=self._workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(self._queue,),
+        )
+
     def submit(self, task: StageTask) -> cf.Future[TaskResult]:
         try:
             return self._pool.submit(_run_in_worker, task)
         except cf.process.BrokenProcessPool:
-            self._pool = cf.ProcessPoolExecutor(
-                max_workers=self._pool._max_workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker,
-                initargs=(self._queue,),
-            )
+            # A crashed stage broke the pool: later tasks get a fresh one
+            self._pool = self._new_pool()
             return self._pool.submit(_run_in_worker, task)
 
     def shutdown(self) -> None:
