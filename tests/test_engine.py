@@ -128,6 +128,30 @@ def test_process_pool_executor_runs_the_same_dag(tmp_path):
     assert ("toy_a", 1.0, "counted") in seen
 
 
+def test_process_pool_recovers_after_a_stage_kills_its_worker(tmp_path):
+    bundle = write_toy_bundle(tmp_path / "bundle")
+    plugins = (*PLUGINS, "tests.test_service_plugin")
+    executor = ProcessPoolExecutor(workers=1)
+    try:
+        crashed, _ = run_bundle(
+            bundle,
+            tmp_path / "out",
+            executor,
+            tmp_path / "store",
+            {"toy_crash": {"crash": True}},
+            plugins=plugins,
+        )
+        # The same executor, its pool broken by the SIGKILL, runs the next job
+        again, _ = run_bundle(
+            bundle, tmp_path / "out2", executor, tmp_path / "store", plugins=plugins
+        )
+    finally:
+        executor.shutdown()
+    assert statuses(crashed)["toy_crash"] == "failed"
+    assert statuses(again)["toy_crash"] == "ran"
+    assert {statuses(again)[s] for s in ("toy_a", "toy_b", "toy_c")} == {"cached"}
+
+
 def test_render_from_a_finished_run_reuses_every_upstream_stage(tmp_path):
     bundle = write_toy_bundle(tmp_path / "bundle")
     run(bundle, tmp_path / "out", tmp_path / "store")
