@@ -184,26 +184,36 @@ def _unit_chunk(
 def _rays32_chunk(
     origins: np.ndarray, directions: np.ndarray, sl: slice
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Float32 origins and unit directions of one chunk, as Embree takes them.
+    """Float32 C-contiguous origins and unit directions of one chunk, as Embree takes them.
 
-    One converting copy of each array, the normalisation in place. Rays whose float32 form
-    is not usable (non-finite, zero or overflowing length) go through the float64 checks of
-    :func:`_unit_chunk`, which raise with the ray's global index.
+    At most one converting copy of each array (none for float32 input whose directions are
+    already unit), the normalisation in place. Rays whose float32 form is not usable
+    (non-finite, zero or overflowing length) go through the float64 checks of
+    :func:`_unit_chunk`, which raise with the ray's global index. The arrays returned may be
+    views of the caller's: they are never written to.
     """
-    o = np.array(origins[sl], dtype=np.float32, order="C")
-    d = np.array(directions[sl], dtype=np.float32, order="C")
-    length2 = np.einsum("ij,ij->i", d, d)
-    if o.shape[0] and not (
-        np.isfinite(o.sum()) and length2.min() > _MIN_LENGTH2_F32 and length2.max() < np.inf
-    ):
+    o = np.ascontiguousarray(origins[sl], dtype=np.float32)
+    d = np.ascontiguousarray(directions[sl], dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # such rays take the float64 path
+        length2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
+    if not o.shape[0]:
+        return o, d
+    lo, hi = length2.min(), length2.max()
+    if not (np.isfinite(o.sum()) and lo > _MIN_LENGTH2_F32 and hi < np.inf):
         o64, unit64 = _unit_chunk(origins, directions, sl)
         return o64.astype(np.float32), unit64.astype(np.float32)
-    d /= np.sqrt(length2)[:, None]
+    if lo < 1.0 - _UNIT_TOLERANCE or hi > 1.0 + _UNIT_TOLERANCE:
+        if np.shares_memory(d, directions):
+            d = d.copy()
+        d /= np.sqrt(length2)[:, None]
     return o, d
 
 
 _MIN_LENGTH2_F32 = 1e-30
 """Squared float32 direction lengths at or below this take the float64 path."""
+
+_UNIT_TOLERANCE = 4e-7
+"""Directions whose squared float32 length is this close to 1 are cast as they are."""
 
 
 def _at(bound: np.ndarray, sl: slice) -> np.ndarray:
@@ -377,7 +387,7 @@ class RayCaster:
             Wrong shapes, non-finite or zero-length rays, NaN bounds, negative tnear.
         """
         o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-        hits = _empty_hits(o.shape[0])
+        hits = _unfilled_hits(o.shape[0])
 
         def job(sl: slice) -> None:
             o_c, d_c = _rays32_chunk(o, d, sl)
@@ -407,14 +417,14 @@ class RayCaster:
         return blocked
 
 
-def _empty_hits(n: int) -> Hits:
-    """Hits of n rays, all misses, to be filled chunk by chunk."""
+def _unfilled_hits(n: int) -> Hits:
+    """Hits of n rays, uninitialised: every chunk job writes all fields of its slice."""
     return Hits(
-        t=np.full(n, np.inf, dtype=np.float32),
-        prim_id=np.full(n, -1, dtype=np.int64),
-        u=np.zeros(n, dtype=np.float32),
-        v=np.zeros(n, dtype=np.float32),
-        geom_id=np.full(n, -1, dtype=np.int64),
+        t=np.empty(n, dtype=np.float32),
+        prim_id=np.empty(n, dtype=np.int64),
+        u=np.empty(n, dtype=np.float32),
+        v=np.empty(n, dtype=np.float32),
+        geom_id=np.empty(n, dtype=np.int64),
     )
 
 
@@ -477,7 +487,7 @@ class CompositeCaster:
     ) -> Hits:
         """Closest hit over the scene and every object; see :meth:`RayCaster.intersect`."""
         o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-        hits = _empty_hits(o.shape[0])
+        hits = _unfilled_hits(o.shape[0])
 
         def job(sl: slice) -> None:
             o_c, d_c = _rays32_chunk(o, d, sl)
