@@ -30,13 +30,13 @@ from stages.form_factors import form_factors, stratified_triangle_points
 from stages.inverse_radiosity import (
     InverseOptions,
     InverseRadiosityError,
-    _Counter,
     eq1_intensity,
     eq2_reflectance,
     free_fraction,
     light_geometry,
     reconstruct,
 )
+from stages.inverse_types import ClampCounter
 from stages.patches import make_patches
 from stages.radiosity import solve_radiosity
 from stages.raycast import RayCaster
@@ -173,7 +173,7 @@ def test_eq1_eq2_are_inverse_and_clamp():
     I = eq1_intensity(B, rho, H, G)
     np.testing.assert_allclose(I, (B / rho - H) / 0.1)
     np.testing.assert_allclose(eq2_reflectance(B, I, G, H, 0.98), rho[None], rtol=1e-12)
-    c = _Counter()
+    c = ClampCounter()
     assert eq1_intensity(B, rho, H * 10, G, c).min() == 0.0 and c["eq1_negative"] == 3
     assert eq2_reflectance(B * 10, I, G, H, 0.98, c).max() == 0.98
     assert c["reflectance_above_max"] == 3

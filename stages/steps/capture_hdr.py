@@ -18,7 +18,7 @@ from pipeline.stage import StageContext, StageFailure
 
 
 def _stack(tree: Path, entries: list[dict], view: str):
-    from stages.hdr_merge import resolve_exposure_times
+    from stages.hdr_brackets import resolve_exposure_times
     from stages.imageio import read_ldr_u8
 
     paths = [tree / e["file"] for e in entries]
