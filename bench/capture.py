@@ -136,10 +136,6 @@ def main() -> None:
         args.json.write_text(json.dumps(rows, indent=2))
 
 
-if __name__ == "__main__":
-    main()
-
-
 # --- reconstruction
 # Camera and geometry reconstruction (issue 6) on the Mitsuba-rendered multi-view room of
 # tests/multiview_scene.py: the time of each stage next to its error against the known truth
@@ -245,4 +241,5 @@ def reconstruction_bench() -> None:
 
 
 if __name__ == "__main__":
+    main()
     reconstruction_bench()

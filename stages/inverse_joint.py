@@ -99,7 +99,8 @@ def refine_jointly(samples, B, B_err, H, geo, polygon, known, rho0, opts, counte
         for k in cols:
             s = x[col_of[k]]
             if not s > 1.0 / opts.max_reflectance:
-                counter.add("reflectance_above_max", 1)
+                # s <= 0 or NaN: 1/rho crossed zero, rho beyond any bound (either sign)
+                counter.add("reflectance_above_max" if s > 0 else "joint_inverse_not_positive", 1)
                 s = 1.0 / opts.max_reflectance
             rho[k, c] = 1.0 / s
             err[k, c] = math.sqrt(max(cov[col_of[k], col_of[k]], 0.0)) * rho[k, c] ** 2

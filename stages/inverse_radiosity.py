@@ -225,7 +225,8 @@ def reconstruct(
             f"known polygon {names[known_polygon]!r} {why}: no intensity can be anchored; "
             "give the reflectance of a seen polygon the light shines on"
         )
-    counter = ClampCounter()
+    if opts.outer_iterations < 1:
+        raise InverseRadiosityError(f"outer_iterations must be >= 1, got {opts.outer_iterations}")
     area = np.bincount(polygon, weights=patches.areas, minlength=K)
     seen_poly = np.bincount(polygon[seen], minlength=K) > 0
     Ff = np.asarray(F, dtype=np.float64)
@@ -240,7 +241,7 @@ def reconstruct(
     rho = np.zeros((K, 3))
     rho_change, it, rough = np.inf, 0, 0.0
     free_f = np.ones(P) if free is None else np.clip(np.asarray(free, np.float64), 0.05, 1.0)
-    for it in range(1, max(opts.outer_iterations, 1) + 1):
+    for it in range(1, opts.outer_iterations + 1):
         counter = ClampCounter()  # the clamps of the last pass are reported
         H = (Ff @ B_fill) / free_f[:, None]
         rho_p, err, done, order, samples = propagate(

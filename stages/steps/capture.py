@@ -13,7 +13,11 @@ class HdrMergeParams(StageParams):
     method: Literal["debevec", "robertson"] = Field("debevec", description="camera response fit")
     align: bool = Field(True, description="align hand-held brackets (median threshold bitmaps)")
     samples: int | None = Field(
-        None, ge=10, le=100000, description="pixels sampled for the response fit (None: auto)"
+        None,
+        ge=16,
+        le=100000,
+        description="pixels sampled for the response fit (None: auto; Debevec needs "
+        "samples x (brackets - 1) > 255)",
     )
     smoothness: float = Field(50.0, gt=0, description="Debevec-Malik smoothness weight (lambda)")
 
