@@ -12,7 +12,16 @@ the inverse radiosity (Grosch, Müller, Kresse 2003, sections 2.2-2.3), next to
 * with ``--rerender``: the re-render's per-pixel mean relative error against the photo, next to
   Mitsuba's noise floor (the same measure against ``truth_photo_second_seed.exr``).
 
-Run ``.venv/bin/python bench/reconstruct.py [--sizes 0.6 0.5 0.35 0.25] [--rerender]``.
+With ``--light``, instead: the ``light_position`` stage's steps on a scene folder (default
+the example room; ``--scene examples/demo-room`` or a rendered preset), each timed, with its
+error against ``truth.json`` and its reported std: the 3D fit of the annotations (paper section
+2.4), its maximum-likelihood polish in the image, the photometric refinement; then an
+annotation-noise Monte Carlo (``--draws``, ``annotation_noise_px`` redrawn around the true
+pixels): RMS error and mean squared Mahalanobis error (3 when the covariance is honest) of the
+3D and the image fit.
+
+Run ``.venv/bin/python bench/reconstruct.py [--sizes 0.6 0.5 0.35 0.25] [--rerender]`` or
+``.venv/bin/python bench/reconstruct.py --light [--scene DIR] [--draws 200]``.
 """
 
 from __future__ import annotations
@@ -174,10 +183,110 @@ def main(sizes: list[float], rerender: bool) -> None:
     )
 
 
+def _clean_annotations(light: dict, picked, n_lines: int, truth: np.ndarray) -> dict:
+    """The annotations with their noise taken out: each pixel moved to where the true light
+    puts it (shadow corners), or onto the true shadow edge's image (shadow edges)."""
+    import copy
+
+    from stages.light_image_fit import predicted_pixels
+
+    corners, edges = predicted_pixels(
+        [c.image for c in picked[:n_lines]], [c.image for c in picked[n_lines:]], truth
+    )
+    clean = copy.deepcopy(light)
+    for entry, pixel in zip(clean["shadow_lines"], corners, strict=True):
+        entry["shadow_pixel"] = pixel.tolist()
+    for entry, pixels in zip(clean["shadow_planes"], edges, strict=True):
+        entry["shadow_pixels"] = pixels.tolist()
+    return clean
+
+
+def light_main(scene_dir: Path, draws: int) -> None:
+    """The light_position stage's steps on one scene, timed, and the annotation Monte Carlo."""
+    import copy
+
+    from stages.light_refine import refine_light_position
+    from stages.steps.light_position_impl import (
+        _Scene,
+        constraint_candidates,
+        fit_annotations,
+        fit_best_combination,
+    )
+
+    noise_px = 0.5
+    bundle = scene_dir / "bundle"
+    spec = json.loads((bundle / "scene.json").read_text())
+    truth = np.asarray(json.loads((scene_dir / "truth.json").read_text())["light_position"])
+    scene = _Scene(load_polygon_mesh(bundle / spec["geometry"]), load_cameras(bundle / "cameras"))
+    light = spec["light"]
+
+    def row(name, seconds, position, cov):
+        e = np.asarray(position) - truth
+        std = np.sqrt(np.diag(cov))
+        print(f"{name:<22} {seconds:6.2f} s  error {np.linalg.norm(e) * 100:6.2f} cm  "
+              f"xyz {np.round(e * 100, 2).tolist()} cm  std {np.round(std * 100, 2).tolist()} cm  "
+              f"Mahalanobis² {float(e @ np.linalg.solve(cov, e)):.2f}")  # fmt: skip
+
+    t0 = time.perf_counter()
+    options = constraint_candidates(light, scene, noise_px)
+    found = fit_annotations(*options, "huber", noise_px)
+    t_fit = time.perf_counter() - t0
+    print(f"{scene_dir.name}: {found.fit.lines} shadow lines, {found.fit.planes} planes, "
+          f"{found.behind} shadow points behind an occluder")  # fmt: skip
+    row("3D fit (paper)", t_fit, found.fit.position, found.fit.covariance)
+    if found.image is not None:
+        row("  then image fit (ML)", 0.0, found.image.position, found.image.covariance)
+    views, windows = [], []
+    for view in spec["views"]:
+        views.append((scene.cameras[view["name"]], read_image(bundle / view["hdr"], rgb=True)))
+        mine = [e for e in light["shadow_lines"] + light["shadow_planes"]
+                if e["view"] == view["name"]]  # fmt: skip
+        windows.append([np.array(e.get("shadow_pixels", [e.get("shadow_pixel")])) for e in mine])
+    t0 = time.perf_counter()
+    refined = refine_light_position(
+        found.position, found.covariance, views, scene.caster, scene.mesh,
+        light.get("extent"), windows, np.random.default_rng(0),
+    )  # fmt: skip
+    row("photometric refinement", time.perf_counter() - t0, refined.position, refined.covariance)
+    print(f"  {refined.why}; weak directions {np.round(refined.weak_directions, 3).tolist()}")
+
+    if draws <= 0:
+        return
+    _, _, _, picked = fit_best_combination(*options, "huber")
+    clean = _clean_annotations(light, picked, len(options[0]), truth)
+    rng = np.random.default_rng(1)
+    out = {"3D fit": [], "image fit": []}
+    for _ in range(draws):
+        noisy = copy.deepcopy(clean)
+        for e in noisy["shadow_lines"]:
+            e["shadow_pixel"] = (
+                np.asarray(e["shadow_pixel"]) + rng.normal(0, noise_px, 2)
+            ).tolist()
+        for e in noisy["shadow_planes"]:
+            p = np.asarray(e["shadow_pixels"])
+            e["shadow_pixels"] = (p + rng.normal(0, noise_px, p.shape)).tolist()
+        f = fit_annotations(*constraint_candidates(noisy, scene, noise_px), "huber", noise_px)
+        for name, x, cov in (("3D fit", f.fit.position, f.fit.covariance),
+                             ("image fit", f.position, f.covariance)):  # fmt: skip
+            e = x - truth
+            out[name].append((float(np.linalg.norm(e)), float(e @ np.linalg.solve(cov, e))))
+    for name, v in out.items():
+        v = np.asarray(v)
+        rms, median = np.sqrt(np.mean(v[:, 0] ** 2)) * 100, np.median(v[:, 0]) * 100
+        print(f"Monte Carlo {draws} x {noise_px} px, {name:<9}: RMS error {rms:5.1f} cm, "
+              f"median {median:5.1f} cm, mean Mahalanobis² {v[:, 1].mean():.2f}")  # fmt: skip
+
+
 if __name__ == "__main__":
     logging.basicConfig(level=logging.WARNING)
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", type=float, nargs="+", default=[0.6, 0.5, 0.35, 0.25])
     parser.add_argument("--rerender", action="store_true", help="also re-render the view")
+    parser.add_argument("--light", action="store_true", help="the light_position stage instead")
+    parser.add_argument("--scene", type=Path, default=SCENE, help="scene folder for --light")
+    parser.add_argument("--draws", type=int, default=200, help="annotation Monte Carlo draws")
     args = parser.parse_args()
-    main(args.sizes, args.rerender)
+    if args.light:
+        light_main(args.scene, args.draws)
+    else:
+        main(args.sizes, args.rerender)

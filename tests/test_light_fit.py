@@ -642,3 +642,132 @@ def test_example_room(example_room):
         np.sqrt(np.mean(np.square(stds))),
     )
     assert 1 / COV_FACTOR < rms / np.sqrt(np.mean(np.square(stds))) < COV_FACTOR
+
+
+# ---------------------------------------------------------------------------------------------
+# The maximum-likelihood fit in the image (stages.light_image_fit)
+
+IMAGE_NOISE_PX = 0.5
+IMAGE_DRAWS = 150
+IMAGE_BOX = (np.array([2.0, 2.4, 0.0]), np.array([2.5, 2.9, 0.5]))
+IMAGE_LIGHT = np.array([1.2, 2.1, 2.45])
+MAHAL_RANGE = (2.0, 3.6)
+"""Mean squared Mahalanobis error of the image fit over the draws: 3 for an honest
+covariance, less by the s0² >= 1 floor (9 dof), ±0.4 of Monte Carlo spread."""
+
+
+def image_camera():
+    """A 320 x 240 pinhole at (0.5, 0.3, 1.4) looking at the box (as in the example room)."""
+    from stages.cameras import ViewCamera
+
+    centre, target = np.array([0.5, 0.3, 1.4]), np.array([2.2, 2.6, 0.3])
+    z = (target - centre) / np.linalg.norm(target - centre)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return ViewCamera("v", "PINHOLE", 320, 240, np.array([251.0, 251.0, 160.0, 120.0]), R,
+                      -R @ centre)  # fmt: skip
+
+
+def floor_shadow(light: np.ndarray, through: np.ndarray) -> np.ndarray:
+    return light + (through - light) * light[2] / (light[2] - through[2])
+
+
+def image_annotations(cam, noise_px: float, rng):
+    """Shadow corners of the box's four top corners and shadow edges of two top edges (two
+    pixels each) on the floor, as (ImageShadowLine list, ImageShadowPlane list) and as the
+    3D constraints the stage makes of the same pixels (sigma: noise × depth / f / cos)."""
+    from stages.light_image_fit import ImageShadowLine, ImageShadowPlane
+
+    lo, hi = IMAGE_BOX
+    top = [np.array([x, y, hi[2]]) for x, y in ((lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]),
+                                                 (lo[0], hi[1]))]  # fmt: skip
+    up = np.array([0.0, 0.0, 1.0])
+
+    def observe(point):
+        px = cam.project(point[None])[0][0] + rng.normal(0.0, noise_px, 2) * (noise_px > 0)
+        o, d = cam.pixel_rays(px[None])
+        hit = o[0] - d[0] * o[0][2] / d[0][2]
+        sigma = noise_px * np.linalg.norm(hit - o[0]) / 251.0 / abs(d[0][2])
+        return px, hit, sigma
+
+    img_lines, img_planes, lines, planes = [], [], [], []
+    for v in top:
+        px, hit, sigma = observe(floor_shadow(IMAGE_LIGHT, v))
+        img_lines.append(ImageShadowLine(cam, px, v, np.zeros(3), up))
+        lines.append(ShadowLine(shadow_point=hit, vertex=v, sigma_m=max(sigma, 1e-6)))
+    for a, b in ((top[1], top[2]), (top[2], top[3])):
+        obs = [observe(floor_shadow(IMAGE_LIGHT, a + f * (b - a))) for f in (0.25, 0.75)]
+        pixels, hits = np.array([o[0] for o in obs]), np.array([o[1] for o in obs])
+        img_planes.append(ImageShadowPlane(cam, pixels, np.array([a, b]), np.zeros((2, 3)),
+                                           np.tile(up, (2, 1))))  # fmt: skip
+        sigma = max(max(o[2] for o in obs), 1e-6)
+        planes.append(ShadowPlane(edge=np.array([a, b]), shadow_points=hits, sigma_m=sigma))
+    return img_lines, img_planes, lines, planes
+
+
+def test_image_fit_is_exact_without_noise():
+    from stages.light_image_fit import fit_in_image
+
+    cam = image_camera()
+    lines, planes, _, _ = image_annotations(cam, 0.0, np.random.default_rng(0))
+    fit = fit_in_image(lines, planes, IMAGE_NOISE_PX, IMAGE_LIGHT + [0.2, -0.1, 0.15])
+    assert fit.converged
+    assert np.linalg.norm(fit.position - IMAGE_LIGHT) < 1e-6
+    assert fit.rms_px < 1e-6 and fit.s0_sq == 1.0 and fit.dof == 2 * 4 + 4 - 3
+    assert np.all(np.linalg.eigvalsh(fit.covariance) > 0)
+    assert json.loads(json.dumps(fit.to_json()))["dof"] == fit.dof
+
+
+def test_image_fit_beats_the_3d_fit_and_its_covariance_is_honest():
+    # Both fits of the same noisy pixels; the image fit weighs each pixel by its sensitivity
+    from stages.light_image_fit import fit_in_image
+
+    cam, rng = image_camera(), np.random.default_rng(5)
+    err_3d, err_img, mahal = [], [], []
+    for _ in range(IMAGE_DRAWS):
+        img_lines, img_planes, lines, planes = image_annotations(cam, IMAGE_NOISE_PX, rng)
+        fit3 = fit_light_position(lines, planes, loss="linear")
+        fit = fit_in_image(img_lines, img_planes, IMAGE_NOISE_PX, fit3.position)
+        d = fit.position - IMAGE_LIGHT
+        err_3d.append(np.linalg.norm(fit3.position - IMAGE_LIGHT))
+        err_img.append(np.linalg.norm(d))
+        mahal.append(float(d @ np.linalg.solve(fit.covariance, d)))
+    rms_3d, rms_img = (float(np.sqrt(np.mean(np.square(e)))) for e in (err_3d, err_img))
+    logger.info("image fit: RMS %.4f m (3D fit %.4f m), mean Mahalanobis² %.2f",
+                rms_img, rms_3d, np.mean(mahal))  # fmt: skip
+    assert rms_img < 0.95 * rms_3d
+    assert MAHAL_RANGE[0] < float(np.mean(mahal)) < MAHAL_RANGE[1]
+
+
+def test_image_fit_bad_input_is_a_clear_error():
+    from stages.light_image_fit import ImageFitError, fit_in_image
+
+    cam = image_camera()
+    lines, planes, _, _ = image_annotations(cam, 0.0, np.random.default_rng(0))
+    with pytest.raises(ImageFitError, match="at least 3"):
+        fit_in_image(lines[:1], [], IMAGE_NOISE_PX, IMAGE_LIGHT)
+    with pytest.raises(ImageFitError, match="noise_px"):
+        fit_in_image(lines, planes, 0.0, IMAGE_LIGHT)
+    with pytest.raises(ImageFitError, match="start"):
+        fit_in_image(lines, planes, IMAGE_NOISE_PX, [1.0, np.nan, 2.0])
+    # A light at the height of the box top: the rays through the top corners never reach
+    # the floor
+    with pytest.raises(ImageFitError, match="undefined at the start"):
+        fit_in_image(lines, planes, IMAGE_NOISE_PX, [1.2, 2.1, 0.5])
+    # Two shadow corners of one vertex: the light is free along the line through it
+    with pytest.raises(ImageFitError, match="do not determine"):
+        fit_in_image([lines[0], lines[0]], [], IMAGE_NOISE_PX, IMAGE_LIGHT)
+
+
+def test_image_fit_names_a_wrong_annotation():
+    from stages.light_image_fit import ImageShadowLine, fit_in_image
+
+    cam = image_camera()
+    lines, planes, _, _ = image_annotations(cam, 0.0, np.random.default_rng(0))
+    bad = lines[2]
+    lines[2] = ImageShadowLine(cam, bad.pixel + [4.0, -3.0], bad.vertex, bad.surface_point,
+                               bad.surface_normal)  # fmt: skip
+    fit = fit_in_image(lines, planes, IMAGE_NOISE_PX, IMAGE_LIGHT)
+    assert fit.s0_sq > 1.0  # the misfit widens the covariance
+    assert any("line 2" in w for w in fit.warnings), fit.warnings

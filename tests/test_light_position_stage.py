@@ -59,6 +59,11 @@ def test_hidden_shadow_corners_are_found_behind_the_occluder(example_room, tmp_p
     assert data["refinement"]["determined_directions"] >= 2
     if data["refinement"]["determined_directions"] < 3:
         assert data["refinement"]["warnings"]
+    # the annotations' image fit (the refinement's prior) matches its 0.5 px noise
+    assert data["image_fit"]["converged"] and data["image_fit"]["rms_px"] < 1.0
+    assert np.allclose(data["std_m"], std)
+    prior = np.array(data["image_fit"]["position"])
+    print(f"  annotation fit (image) {np.linalg.norm(prior - truth) * 100:.1f} cm")
 
 
 def test_too_few_constraints_is_a_clear_stage_failure(tmp_path):

@@ -2,9 +2,10 @@
 
 Scenes: the shared Mitsuba example room (its light is 2 of 3 directions determined by its
 visible shadow, see the module docstring), the shipped ``examples/demo-room``, and the
-``asym-room`` preset (an asymmetric, textured spot; rendered here by Mitsuba). Each starts
-from the annotation fit the ``light_position`` stage makes (Grosch, Müller, Kresse 2003,
-section 2.4) and its covariance. Printed numbers: ``pytest -s``.
+``asym-room`` (an asymmetric, textured spot) and ``small-room`` presets, rendered here by
+Mitsuba. Each starts from the annotation fit the ``light_position`` stage makes (Grosch,
+Müller, Kresse 2003, section 2.4; its 3D fit polished in the image) and its covariance.
+Printed numbers: ``pytest -s``.
 """
 
 from __future__ import annotations
@@ -21,18 +22,24 @@ from stages.light_refine import (
     LightRefineError,
     LightRefinement,
     RefineOptions,
-    _lit_fraction,
-    _visible,
     refine_light_position,
 )
+from stages.light_visibility import lit_fraction, visible
 from stages.mesh_io import PolygonMesh, load_polygon_mesh
-from stages.raycast import RayCaster
+from stages.raycast import RayCaster, offset_origins
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 POSITION_TOL_M = 0.02
 """Issue 4's target: the light within 2 cm."""
+SMALL_ROOM_TOL_M = 0.04
+"""Small-room preset (160 x 120, 32 spp): measured 2.7 cm."""
+CHI2_3_99 = 11.34
+"""99 % quantile of χ² with 3 dof: the error against the reported covariance."""
 DETERMINED_TOL_M = 0.01
 """Example room: error across the undetermined direction (measured ~5 mm)."""
+NULL_RATIO = 0.1
+"""Example room: the shadows' information along the corner line / the prior's (measured 0.01;
+exactly 0 for the point light, the rest finite differences)."""
 ALIGNED_COS = 0.99
 """Example room: the reported weak direction is the line from the corner to the light."""
 EXACT_EDGE_TOL = 2e-3
@@ -44,11 +51,7 @@ shadow of a mesh vertex (measured 0.023; unsplit such a pixel can be off by 0.2)
 
 def _scene(root: Path):
     """Cameras, mesh, caster, views, annotation windows, the annotation fit and the truth."""
-    from stages.steps.light_position_impl import (
-        _Scene,
-        constraint_candidates,
-        fit_best_combination,
-    )
+    from stages.steps.light_position_impl import _Scene, constraint_candidates, fit_annotations
 
     bundle = root / "bundle"
     spec = json.loads((bundle / "scene.json").read_text())
@@ -56,7 +59,7 @@ def _scene(root: Path):
     cams = load_cameras(bundle / spec["cameras"])
     light = spec["light"]
     lines, planes = constraint_candidates(light, _Scene(mesh, cams), 0.5)
-    fit = fit_best_combination(lines, planes, "huber")[0]
+    fit = fit_annotations(lines, planes, "huber", 0.5)
     views, windows = [], []
     for view in spec["views"]:
         views.append((cams[view["name"]], read_image(bundle / view["hdr"], rgb=True)))
@@ -110,6 +113,9 @@ def test_example_room_determines_two_directions_and_says_which_not(
     corner_line /= np.linalg.norm(corner_line)
     assert r.determined_directions == 2
     assert abs(float(r.weak_directions[0] @ corner_line)) >= ALIGNED_COS
+    # no shadow moves along it (see the next test): the shadows' Fisher information is ~0
+    assert r.information_ratio[0] < NULL_RATIO < r.information_ratio[1]
+    assert abs(float(r.information_axes[0] @ corner_line)) >= ALIGNED_COS
     delta = r.position - truth
     along = float(delta @ corner_line)
     across = float(np.linalg.norm(delta - along * corner_line))
@@ -120,6 +126,38 @@ def test_example_room_determines_two_directions_and_says_which_not(
     std_along = float(np.sqrt(corner_line @ r.covariance @ corner_line))
     assert abs(along) <= 2.0 * std_along
     assert any("determine only 2 of 3" in w for w in r.warnings)
+
+
+def test_example_room_shadows_do_not_move_along_the_corner_line(example: dict) -> None:
+    # Why the third direction is the prior's: every visible shadow edge is cast by an edge
+    # through corner (2.5, 2.4, 0.5) (the top edge x = 2.5, and the face y = 2.4 edge-on to
+    # the light); the corners whose shadows would move (2.5, 2.9, 0.5), (2.0, 2.9, 0.5) cast
+    # them behind the box. A light 10 cm along the corner line lights no pixel differently.
+    from stages.light_visibility import CORNERS, surface_hits
+
+    cam = example["views"][0][0]
+    mesh, caster, truth = example["mesh"], example["caster"], example["truth"]
+    u, v = np.meshgrid(np.arange(170, 262) + 0.5, np.arange(140, 200) + 0.5)
+    centres = np.stack([u.ravel(), v.ravel()], axis=1)
+    polygon = surface_hits(cam, centres, caster, mesh.face_polygon)[2]
+    corners, same = [], np.ones(len(centres), dtype=bool)
+    for offset in CORNERS:
+        p, n, poly = surface_hits(cam, centres + offset, caster, mesh.face_polygon)
+        corners.append(offset_origins(p, n, 1e-4))
+        same &= poly == polygon
+    corners = np.stack(corners, axis=1)[same]
+    line = truth - np.array([2.5, 2.4, 0.5])
+    line /= np.linalg.norm(line)
+
+    def lit(light):
+        return lit_fraction(corners, np.tile(light, (len(corners), 1)), caster)[0]
+
+    at_truth = lit(truth)
+    assert np.sum((at_truth > 0.01) & (at_truth < 0.99)) > 20  # the visible shadow edges
+    for step in (-0.1, 0.1):
+        assert np.abs(lit(truth + step * line) - at_truth).max() < 1e-3
+    across = np.cross(line, [0.0, 0.0, 1.0])
+    assert np.abs(lit(truth + 0.01 * across / np.linalg.norm(across)) - at_truth).max() > 0.05
 
 
 def test_example_room_result_is_json(example_refined: LightRefinement) -> None:
@@ -149,6 +187,23 @@ def test_asym_room_within_2_cm() -> None:
     assert r.determined_directions == 3
     assert err <= POSITION_TOL_M
     assert err <= 3.0 * float(np.linalg.norm(r.std_m))
+
+
+def test_small_room_all_three_directions() -> None:
+    # 160 x 120, 32 spp: from the image fit's prior its weakest direction (~55 × the prior's
+    # information) is determined only when the inverse square's change with the light stays
+    # out of χ² (light_objective: 14 ×, 8 cm and 2 of 3 with it). The χ² minimum is ~2.6 cm
+    # from the truth over annotation draws (the truth at Δχ² ≈ 3), within its std.
+    from tests.scenes import render_scene
+
+    s = _scene(render_scene("small-room", brackets=False))
+    r = _refine(s)
+    err = _report("small-room", s, r)
+    assert r.converged, r.why
+    assert r.determined_directions == 3
+    assert err <= SMALL_ROOM_TOL_M
+    d = r.position - s["truth"]
+    assert float(d @ np.linalg.solve(r.covariance, d)) <= CHI2_3_99
 
 
 def test_photo_without_shadows_keeps_the_start(example: dict) -> None:
@@ -245,7 +300,7 @@ def test_lit_fraction_is_exact_for_a_straight_edge() -> None:
     centres = np.stack([x_edge + rng.uniform(-0.02, 0.02, n), rng.uniform(0.3, 0.7, n),
                         np.full(n, HEIGHT_M)], 1)  # fmt: skip
     squares = _squares(centres, 0.01, rng.uniform(0, np.pi, n))
-    frac, rays = _lit_fraction(squares, np.broadcast_to(light, (n, 3)), caster)
+    frac, rays = lit_fraction(squares, np.broadcast_to(light, (n, 3)), caster)
     exact = np.array([_clipped_area(sq, x_edge) for sq in squares])
     cut = (exact > 0) & (exact < 1)
     assert cut.sum() > 100
@@ -263,12 +318,12 @@ def test_lit_fraction_near_a_shadow_corner() -> None:
     centres = np.concatenate([corner[:2] + offsets, np.full((n, 1), HEIGHT_M)], axis=1)
     squares = _squares(centres, 0.02, rng.uniform(0, np.pi, n))
     lights = np.broadcast_to(light, (n, 3))
-    frac = _lit_fraction(squares, lights, caster, force=np.ones(n, dtype=bool))[0]
+    frac = lit_fraction(squares, lights, caster, force=np.ones(n, dtype=bool))[0]
     g = (np.arange(128) + 0.5) / 128
     s, t = (a.ravel() for a in np.meshgrid(g, g))
     w = np.stack([(1 - s) * (1 - t), s * (1 - t), s * t, (1 - s) * t], 1)  # bilinear weights
     dense = np.array([
-        _visible(w @ sq, np.broadcast_to(light, (len(w), 3)), caster).mean() for sq in squares
+        visible(w @ sq, np.broadcast_to(light, (len(w), 3)), caster).mean() for sq in squares
     ])  # fmt: skip
     cut = (dense > 0) & (dense < 1)
     assert cut.sum() > 50

@@ -19,7 +19,7 @@ class LightPositionParams(StageParams):
 
 @stage(
     name="light_position",
-    version="3",  # photometric refinement from the shadows in the photographs
+    version="4",  # image-space ML annotation fit as the prior; calibrated pixel noise
     inputs={
         "annotations": "light.annotations",
         "cameras": "cameras",

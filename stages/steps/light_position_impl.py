@@ -1,5 +1,7 @@
 """Body of the ``light_position`` stage: annotated shadow pixels -> 3D shadow lines and
-planes -> the least-squares light position (paper section 2.4, ``stages/light_fit.py``).
+planes -> the least-squares light position (paper section 2.4, ``stages/light_fit.py``) ->
+its maximum-likelihood polish in the image (``stages/light_image_fit.py``) -> the photometric
+refinement from the photographs' shadows (``stages/light_refine.py``).
 
 A shadow pixel becomes a 3D point where its camera ray meets the geometry. When that first
 hit lies on the occluder itself (the polygons connected to the occluding vertex or edge), the
@@ -8,13 +10,21 @@ second candidate. Every combination of candidates is fitted and the one with the
 outliers, then the smallest residual, wins (first hits win ties); the figures count the
 shadow points taken from behind an occluder.
 
-The noise of a shadow point is ``annotation_noise_px × distance / focal / cos(incidence)``
-metres: the along-view spread on a tilted surface, an upper bound of the isotropic one.
+For the 3D fit the noise of a shadow point is ``annotation_noise_px × distance / focal /
+cos(incidence)`` metres: the along-view spread on a tilted surface, an upper bound of the
+isotropic one. The image fit then weighs the inliers' pixels by their actual sensitivity
+(``annotation_noise_px`` per pixel coordinate); its position and covariance are the prior of
+the refinement, and the answer where the photographs' shadows say nothing.
+
+``light_position.json``: ``position``, ``std_m`` and ``covariance_m2`` of the final answer,
+``extent``, ``source`` (``fit`` or ``fit+photometric``), and the blocks ``fit`` (3D),
+``image_fit`` (None if it failed: ``image_fit_error`` says why) and ``refinement``.
 """
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -65,9 +75,9 @@ class _Scene:
 
     def surface_point(
         self, view: str, pixel, where: str, exclude: set[int] = frozenset()
-    ) -> tuple[np.ndarray, float, int]:
+    ) -> tuple[np.ndarray, float, int, np.ndarray]:
         """The first surface point of a pixel's ray not on an excluded polygon, its 1-sigma
-        noise per pixel (metres), and how many hits were skipped."""
+        noise per pixel (metres), how many hits were skipped, and the surface's unit normal."""
         cam = self.camera(view, where)
         u, v = float(pixel[0]), float(pixel[1])
         if not (0 <= u <= cam.width and 0 <= v <= cam.height):
@@ -91,7 +101,7 @@ class _Scene:
         point = origin[0] + t * direction[0]
         cos = abs(float(self.normals[face] @ direction[0]))
         sigma_per_px = t / cam.focal_px() / max(cos, MIN_COS)
-        return point, sigma_per_px, skipped
+        return point, sigma_per_px, skipped, self.normals[face]
 
     def point(self, spec, where: str) -> np.ndarray:
         """A POINT of the bundle: [x, y, z] world metres, or {view, pixel}."""
@@ -100,56 +110,101 @@ class _Scene:
         return np.asarray(spec, dtype=np.float64)
 
 
+@dataclass(frozen=True, eq=False)
+class Candidate:
+    """One reading of an annotation: the 3D constraint (``ShadowLine``/``ShadowPlane``) for
+    :mod:`stages.light_fit`, the same pixels with their receiving planes for
+    :mod:`stages.light_image_fit`, and whether the shadow points lie behind the occluder."""
+
+    constraint: object
+    image: object
+    behind: bool
+
+
 def _candidates(scene: _Scene, view: str, pixels, where: str, occluder: set[int]):
-    """[(points (k,3), sigma_per_px, behind_occluder)]: the first hits, and the first hits
-    beyond the occluder where they differ."""
+    """[(points (k,3), normals (k,3), sigma_per_px, behind_occluder)]: the first hits, and
+    the first hits beyond the occluder where they differ."""
     first = [scene.surface_point(view, px, where) for px in pixels]
+    options = [first]
     beyond = [scene.surface_point(view, px, where, occluder) for px in pixels]
-    options = [(np.array([f[0] for f in first]), max(f[1] for f in first), False)]
     if any(b[2] for b in beyond):
-        options.append((np.array([b[0] for b in beyond]), max(b[1] for b in beyond), True))
-    return options
+        options.append(beyond)
+    return [
+        (np.array([h[0] for h in hits]), np.array([h[3] for h in hits]),
+         max(h[1] for h in hits), k == 1)
+        for k, hits in enumerate(options)
+    ]  # fmt: skip
 
 
 def constraint_candidates(annotations: dict, scene: _Scene, noise_px: float):
-    """Per constraint (lines first, then planes) its candidate ShadowLine/ShadowPlane objects,
-    each with a flag: True where the shadow point lies behind the occluder."""
+    """Per constraint (lines first, then planes) its :class:`Candidate` readings."""
     from stages.light_fit import ShadowLine, ShadowPlane
+    from stages.light_image_fit import ImageShadowLine, ImageShadowPlane
 
     line_options, plane_options = [], []
     for i, entry in enumerate(annotations.get("shadow_lines", [])):
         where = f"light.shadow_lines[{i}]"
         vertex = scene.point(entry["vertex"], f"{where}.vertex")
-        options = _candidates(
-            scene, entry["view"], [entry["shadow_pixel"]], where, scene.occluder([vertex])
-        )
-        line_options.append(
-            [
-                (ShadowLine(shadow_point=pts[0], vertex=vertex, sigma_m=noise_px * sigma), behind)
-                for pts, sigma, behind in options
-            ]
-        )
+        pixel = np.asarray(entry["shadow_pixel"], dtype=np.float64)
+        cam = scene.camera(entry["view"], where)
+        options = _candidates(scene, entry["view"], [pixel], where, scene.occluder([vertex]))
+        line_options.append([
+            Candidate(
+                ShadowLine(shadow_point=pts[0], vertex=vertex, sigma_m=noise_px * sigma),
+                ImageShadowLine(cam, pixel, vertex, pts[0], nrm[0]),
+                behind,
+            )
+            for pts, nrm, sigma, behind in options
+        ])  # fmt: skip
     for i, entry in enumerate(annotations.get("shadow_planes", [])):
         where = f"light.shadow_planes[{i}]"
         edge = np.array([scene.point(p, f"{where}.edge[{k}]") for k, p in enumerate(entry["edge"])])
-        options = _candidates(
-            scene, entry["view"], entry["shadow_pixels"], where, scene.occluder(list(edge))
-        )
-        plane_options.append(
-            [
-                (ShadowPlane(edge=edge, shadow_points=pts, sigma_m=noise_px * sigma), behind)
-                for pts, sigma, behind in options
-            ]
-        )
+        pixels = np.asarray(entry["shadow_pixels"], dtype=np.float64).reshape(-1, 2)
+        cam = scene.camera(entry["view"], where)
+        options = _candidates(scene, entry["view"], pixels, where, scene.occluder(list(edge)))
+        plane_options.append([
+            Candidate(
+                ShadowPlane(edge=edge, shadow_points=pts, sigma_m=noise_px * sigma),
+                ImageShadowPlane(cam, pixels, edge, pts, nrm),
+                behind,
+            )
+            for pts, nrm, sigma, behind in options
+        ])  # fmt: skip
     return line_options, plane_options
 
 
 MAX_COMBINATIONS = 1024
 
 
+@dataclass(frozen=True, eq=False)
+class AnnotationFit:
+    """The 3D fit of the best candidate combination and its image-space polish.
+
+    fit : :class:`stages.light_fit.LightFit` (the paper's fit, robust, with outliers)
+    image : :class:`stages.light_image_fit.ImageFit` over the inliers, or None if it failed
+    position, covariance : the image fit's, else the 3D fit's
+    behind : shadow points taken from behind an occluder; tried : combinations fitted
+    """
+
+    fit: object
+    image: object
+    behind: int
+    tried: int
+    image_error: str | None = None
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.fit.position if self.image is None else self.image.position
+
+    @property
+    def covariance(self) -> np.ndarray:
+        return self.fit.covariance if self.image is None else self.image.covariance
+
+
 def fit_best_combination(line_options, plane_options, loss: str):
     """The fit over the candidate combination with the fewest outliers, then the least
-    residual; returns (fit, points taken from behind an occluder, combinations tried)."""
+    residual; returns (fit, points taken from behind an occluder, combinations tried, the
+    picked candidates, lines first)."""
     import itertools
 
     from stages.light_fit import LightFitError, fit_light_position
@@ -163,21 +218,39 @@ def fit_best_combination(line_options, plane_options, loss: str):
         picked = [options[k][c] for k, c in enumerate(combo)]
         try:
             fit = fit_light_position(
-                [p[0] for p in picked[:n_lines]],
-                [p[0] for p in picked[n_lines:]],
+                [p.constraint for p in picked[:n_lines]],
+                [p.constraint for p in picked[n_lines:]],
                 loss=loss,
                 rng=np.random.default_rng(0),
             )
         except LightFitError as exc:
             error = error or exc
             continue
-        behind = sum(p[1] for p in picked)
+        behind = sum(p.behind for p in picked)
         score = (int((~fit.inlier).sum()), round(fit.rms_distance_m, 6), behind)
         if best_score is None or score < best_score:
-            best, best_score = (fit, behind), score
+            best, best_score = (fit, behind, picked), score
     if best is None:
         raise error
-    return best[0], best[1], len(combos)
+    return best[0], best[1], len(combos), best[2]
+
+
+def fit_annotations(line_options, plane_options, loss: str, noise_px: float) -> AnnotationFit:
+    """The robust 3D fit (:func:`fit_best_combination`), then the maximum-likelihood fit of
+    its inliers' pixels in the image (:mod:`stages.light_image_fit`) from its position; when
+    that fails, the 3D fit stands and ``image_error`` says why."""
+    from stages.light_image_fit import ImageFitError, fit_in_image
+
+    fit, behind, tried, picked = fit_best_combination(line_options, plane_options, loss)
+    inliers = [p.image for p, ok in zip(picked, fit.inlier, strict=True) if ok]
+    is_line = [k < len(line_options) for k, ok in enumerate(fit.inlier) if ok]
+    lines = [c for c, line in zip(inliers, is_line, strict=True) if line]
+    planes = [c for c, line in zip(inliers, is_line, strict=True) if not line]
+    try:
+        image = fit_in_image(lines, planes, noise_px, fit.position)
+    except ImageFitError as exc:
+        return AnnotationFit(fit, None, behind, tried, image_error=str(exc))
+    return AnnotationFit(fit, image, behind, tried)
 
 
 def _refine(ctx: StageContext, scene: _Scene, annotations: dict, fit):
@@ -217,30 +290,39 @@ def run_light_position(ctx: StageContext) -> None:
 
     annotations = json.loads((ctx.input("annotations") / "light_annotations.json").read_text())
     scene = _Scene(load_geometry(ctx.input("geometry")), load_cameras(ctx.input("cameras")))
-    line_options, plane_options = constraint_candidates(
-        annotations, scene, ctx.params.annotation_noise_px
-    )
+    noise_px = ctx.params.annotation_noise_px
+    line_options, plane_options = constraint_candidates(annotations, scene, noise_px)
     try:
-        fit, behind, tried = fit_best_combination(line_options, plane_options, ctx.params.loss)
+        found = fit_annotations(line_options, plane_options, ctx.params.loss, noise_px)
     except LightFitError as exc:
         raise StageFailure(f"light: {exc}") from None
+    fit = found.fit
+    position, covariance = found.position, found.covariance
     result = {
-        "position": [float(x) for x in fit.position],
+        "position": [float(x) for x in position],
         "extent": annotations.get("extent"),
         "fit": fit.to_json(),
+        "image_fit": None if found.image is None else found.image.to_json(),
         "source": "fit",
     }
+    if found.image_error:
+        result["image_fit_error"] = found.image_error
     if ctx.params.photometric:
-        refined = _refine(ctx, scene, annotations, fit)
-        result["position"] = [float(c) for c in refined.position]
+        refined = _refine(ctx, scene, annotations, found)
+        position = refined.position
+        covariance = refined.covariance
         result["refinement"] = refined.to_json()
         result["source"] = "fit+photometric" if refined.converged else "fit"
         ctx.figures.update(
             refinement_converged=bool(refined.converged),
             determined_directions=int(refined.determined_directions),
+            information_ratio=[float(v) for v in refined.information_ratio],
             refined_std_m=[float(s) for s in refined.std_m],
             refinement_why=refined.why,
         )
+    result["position"] = [float(c) for c in position]
+    result["covariance_m2"] = [[float(c) for c in row] for row in covariance]
+    result["std_m"] = [float(s) for s in np.sqrt(np.clip(np.diag(covariance), 0, None))]
     out = ctx.output("light.position") / "light_position.json"
     out.write_text(json.dumps(result, indent=1))
     ctx.figures.update(
@@ -249,7 +331,9 @@ def run_light_position(ctx: StageContext) -> None:
         std_m=[float(s) for s in fit.std_m],
         lines=fit.lines,
         planes=fit.planes,
-        constraints_behind_occluder=int(behind),
-        combinations_tried=tried,
+        constraints_behind_occluder=int(found.behind),
+        combinations_tried=found.tried,
         outliers=int((~fit.inlier).sum()),
+        image_fit_rms_px=None if found.image is None else found.image.rms_px,
+        image_fit_std_m=None if found.image is None else [float(s) for s in found.image.std_m],
     )
