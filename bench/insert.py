@@ -15,8 +15,9 @@ shadow, a large one right under the light), at 1, 4, 16 and 64 shadow rays and s
   embreex call, one thread, scene and object in one world-space BVH: the floor);
 * the Pixel Data Array's memory per pixel, and the time of the indirect-light update.
 
-Writes ``bench/insert_error_vs_time.png``. Run: ``.venv/bin/python bench/insert.py [--quick]``
-(``--quick``: 512x341 only, fewer ray counts).
+Writes ``bench/insert_error_vs_time.png``. Run:
+``.venv/bin/python bench/insert.py [--quick] [--rays=1,4,16,64]`` (``--quick``: 512x341 only,
+1 and 16 rays; ``--rays``: these ray counts instead).
 """
 
 from __future__ import annotations
@@ -49,16 +50,19 @@ from stages.insertion import (  # noqa: E402
 )
 from stages.mesh_io import load_polygon_mesh  # noqa: E402
 from stages.patches import make_patches  # noqa: E402
-from stages.pixel_data import direct_change, make_light, pixel_data_from_render  # noqa: E402
+from stages.pixel_data import pixel_data_from_render  # noqa: E402
 from stages.radiosity import solve_radiosity  # noqa: E402
 from stages.raycast import CompositeCaster, RayCaster  # noqa: E402
 from stages.render_view import render_view  # noqa: E402
+from stages.shadow_rays import direct_change, make_light  # noqa: E402
 
 SCENE = ROOT.parent / "shared" / "data" / "scenes" / "example-room"
 RAY_OFFSET_M = 1e-4
 REFERENCE_RAYS = 256
 BRUTE_RAYS = 16
 """Shadow rays per pixel of the brute-force pass that finds the truly affected pixels."""
+REPEATS = 5
+"""The update and its floor are timed best of this many calls (the machine is shared)."""
 PATCH_SIZE_M = 0.8
 RESOLUTIONS = ((512, 341), (1920, 1080))
 RAYS = (1, 4, 16, 64)
@@ -139,11 +143,11 @@ def bare_embree_floor(mesh, obj: InsertedObject, pd, light, mask: np.ndarray, n:
     o32, d32 = o.astype(np.float32), (d / dist[:, None]).astype(np.float32)
     tfar = (dist - RAY_OFFSET_M).astype(np.float32)
     scene.run(o32[:1], d32[:1], dists=tfar[:1].copy(), query="OCCLUDED")
-    t, _ = timed(lambda: scene.run(o32, d32, dists=tfar.copy(), query="OCCLUDED"), 2)
+    t, _ = timed(lambda: scene.run(o32, d32, dists=tfar.copy(), query="OCCLUDED"), REPEATS)
     return t
 
 
-def main(quick: bool = False) -> None:
+def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
     if not SCENE.is_dir():
         sys.exit(f"example room not found at {SCENE}")
     bundle = SCENE / "bundle"
@@ -174,11 +178,14 @@ def main(quick: bool = False) -> None:
         "large shadow (r=0.5 m under the light)": big,
     }
     resolutions = RESOLUTIONS[:1] if quick else RESOLUTIONS
-    rays = (1, 16) if quick else RAYS
+    rays = rays or ((1, 16) if quick else RAYS)
     curve = []
     cache: dict = {}
     brute_times: dict = {}
-    print(f"example room, true light; reference {REFERENCE_RAYS} rays; times in ms (best of 1-2)")
+    print(
+        f"example room, true light; reference {REFERENCE_RAYS} rays; times in ms (the update "
+        f"and its floor best of {REPEATS}, the rest of 1)"
+    )
     t_rad, rad = timed(lambda: radiosity_cache(mesh, scene, light, intensity, rho_poly))
     print(
         f"radiosity cache ({len(rad.solution.patches)} patches of {PATCH_SIZE_M} m): {t_rad:.1f} s"
@@ -318,7 +325,7 @@ def _placement(
         t_brute = brute_times[(W, n)]
         floor = bare_embree_floor(mesh, obj, pd, light, cand, n)
         for k in SUPERSAMPLE:
-            t_upd, res = timed(lambda n=n, k=k: run(n, k), 2)
+            t_upd, res = timed(lambda n=n, k=k: run(n, k), REPEATS)
             ch = res.changed | ref[k].changed
             err = float(np.abs(res.composite - ref[k].composite)[ch].mean()) if ch.any() else 0
             curve.append((W, label, n, k, t_upd, err))
@@ -367,4 +374,8 @@ def _plot(curve) -> None:
 
 
 if __name__ == "__main__":
-    main(quick="--quick" in sys.argv)
+    counts = [a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("--rays=")]
+    main(
+        quick="--quick" in sys.argv,
+        rays=tuple(int(c) for c in counts[-1].split(",")) if counts else None,
+    )

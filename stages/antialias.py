@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from stages.cameras import ViewCamera
-from stages.pixel_data import direct_visibility
 from stages.raycast import CompositeCaster
+from stages.shadow_rays import direct_visibility
 
 FOOTPRINT_MARGIN_PX = 1
 """Pixels added around the objects' projected bounds before sub-pixels are traced."""
@@ -195,7 +195,11 @@ def trace_subpixels(
         )
     origins, dirs = _subpixel_rays(camera, pixels, k)
     hits = caster.intersect(origins, dirs)
-    point = np.where(hits.hit[:, None], hits.points(origins, dirs), 0.0)
+    # Hit points along the unit directions; 0 where nothing is hit
+    hit = hits.hit
+    t = np.where(hit, hits.t, 0.0)
+    point = origins + t[:, None] * dirs
+    point[~hit] = 0.0
     shape = (M, k * k)
     return SubpixelHits(
         pixel=pixels,
@@ -260,18 +264,25 @@ def resolve(
 
 def interpolate_faces(faces: np.ndarray, vertex_values: np.ndarray, tri: np.ndarray, u, v):
     """Vertex values (V, C) interpolated at barycentrics (u, v) of faces ``tri`` (N,)."""
-    corner = faces[tri]
-    w = np.stack([1.0 - u - v, u, v], axis=1)
-    return np.einsum("nk,nkc->nc", w, vertex_values[corner])
+    corner = np.take(faces, tri, axis=0)
+    u = np.asarray(u, np.float64)[:, None]
+    v = np.asarray(v, np.float64)[:, None]
+    out = (1.0 - u - v) * np.take(vertex_values, corner[:, 0], axis=0)
+    out += u * np.take(vertex_values, corner[:, 1], axis=0)
+    out += v * np.take(vertex_values, corner[:, 2], axis=0)
+    return out
 
 
 def object_shading_normals(obj) -> np.ndarray:
     """Unit vertex normals (V, 3) in world: area-weighted face normals, outward."""
     tri = obj.vertices[obj.faces]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 x area x normal
-    n_obj = np.zeros_like(obj.vertices)
-    for c in range(3):
-        np.add.at(n_obj, obj.faces[:, c], cross)
+    idx = obj.faces.ravel()
+    V = obj.vertices.shape[0]
+    n_obj = np.stack(
+        [np.bincount(idx, weights=np.repeat(cross[:, c], 3), minlength=V) for c in range(3)],
+        axis=1,
+    )
     # Normals map by the inverse transpose (row vectors: n @ object_from_world[:3, :3])
     n_world = n_obj @ np.linalg.inv(obj.world_from_object)[:3, :3]
     length = np.linalg.norm(n_world, axis=1, keepdims=True)
@@ -292,30 +303,31 @@ def shade_objects(
     the scene's shadows; a pixel's ``n_samples`` rays dealt out over its sub-pixels), indirect
     light interpolated from the gathered object vertices."""
     M, kk = hits.geom.shape
-    L = np.zeros((M, kk, 3))
-    var = np.zeros((M, kk, 3))
+    L = np.zeros((M * kk, 3))
+    var = np.zeros((M * kk, 3))
     start = np.concatenate([[0], np.cumsum([len(o.faces) for o in objects])])
+    geom = hits.geom.reshape(-1)
     for k, obj in enumerate(objects):
-        rows, cols = np.nonzero(hits.geom == k + 1)
-        if rows.size == 0:
+        flat = np.flatnonzero(geom == k + 1)  # sub-pixels (row-major: pixel, sub-pixel)
+        if flat.size == 0:
             continue
-        prim = hits.prim[rows, cols]
-        u, v = hits.u[rows, cols], hits.v[rows, cols]
+        rows, cols = np.divmod(flat, kk)
+        prim = np.take(hits.prim, flat)
+        u, v = np.take(hits.u, flat), np.take(hits.v, flat)
         normal = interpolate_faces(obj.faces, object_shading_normals(obj), prim, u, v)
-        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-        towards = np.einsum("ij,ij->i", normal, hits.direction[rows, cols]) > 0
+        normal /= np.maximum(np.sqrt(_dot_rows(normal, normal)), 1e-300)[:, None]
+        towards = _dot_rows(normal, np.take(hits.direction.reshape(-1, 3), flat, axis=0)) > 0
         normal[towards] *= -1.0
-        keys = (1 << 45) + (hits.pixel[rows] * kk + cols) * 8 + k
+        keys = (1 << 45) + (np.take(hits.pixel, rows) * kk + cols) * 8 + k
         # The light's intensity once per pixel (toward the mean of its sub-pixels' points)
-        pts = hits.point[rows, cols]
-        uniq, inv = np.unique(rows, return_inverse=True)
-        mean = np.stack([np.bincount(inv, weights=pts[:, c]) for c in range(3)], axis=1)
-        mean /= np.bincount(inv)[:, None]
+        pts = np.take(hits.point.reshape(-1, 3), flat, axis=0)
+        first = np.flatnonzero(np.diff(rows, prepend=-1))  # rows are sorted
+        inv = np.cumsum(np.diff(rows, prepend=rows[0]) > 0)
+        count = np.diff(np.append(first, rows.size))
+        mean = np.add.reduceat(pts, first, axis=0) / count[:, None]
         to_light = light.sampler.position - mean
-        I_px = np.asarray(
-            light.intensity_fn(-to_light / np.linalg.norm(to_light, axis=1, keepdims=True)),
-            np.float64,
-        )
+        to_light /= np.sqrt(_dot_rows(to_light, to_light))[:, None]
+        I_px = np.asarray(light.intensity_fn(-to_light), np.float64)
         # The pixel's shadow rays are dealt out over its sub-pixels
         E_dir, se_dir, _ = direct_visibility(
             pts,
@@ -325,16 +337,20 @@ def shade_objects(
             light,
             everything,
             ray_offset_m,
-            intensity=I_px[inv],
+            intensity=np.take(I_px, inv, axis=0),
         )
-        E_ind = np.zeros((rows.size, 3))
-        var_ind = np.zeros((rows.size, 3))
-        if change is not None:
-            E_ind = np.maximum(
+        var_E = se_dir * se_dir
+        if change is not None:  # and the gathered indirect light
+            E_dir += np.maximum(
                 interpolate_faces(obj.faces, change.E_object_indirect[k], prim, u, v), 0.0
             )
-            var_ind = change.E_object_stderr[start[k] + prim] ** 2
+            var_E += change.E_object_stderr[start[k] + prim] ** 2
         scale = obj.albedo / math.pi
-        L[rows, cols] = scale * (E_dir + E_ind)
-        var[rows, cols] = scale**2 * (se_dir**2 + var_ind)
-    return L, var
+        L[flat] = scale * E_dir
+        var[flat] = scale**2 * var_E
+    return L.reshape(M, kk, 3), var.reshape(M, kk, 3)
+
+
+def _dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot products (N,) of (N, 3) arrays."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]

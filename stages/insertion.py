@@ -7,9 +7,9 @@ an albedo and a placement) recomputes only what they change:
 * **direct light**, only at the pixels the pixel-shaft hierarchy returns
   (:func:`stages.shafts.query_hierarchy`), by jittered shadow rays cast at the objects in
   their own frames first and at the scene only where an object blocks them
-  (:func:`stages.pixel_data.direct_change`): the change is exactly 0 where no object blocks a
+  (:func:`stages.shadow_rays.direct_change`): the change is exactly 0 where no object blocks a
   ray. Rays per pixel are a parameter, or chosen per pixel by the variance oracle;
-* **indirect light** (section "Indirect light" below): the objects' triangles join the
+* **indirect light** (:mod:`stages.insertion_indirect`): the objects' triangles join the
   radiosity system as patches, the changed system is re-solved from the cached solution by
   :func:`stages.radiosity.update_radiosity`, and each pixel's change is interpolated from the
   patches, or final-gathered where an object is close;
@@ -22,6 +22,9 @@ an albedo and a placement) recomputes only what they change:
 * **anti-aliasing** (section 4, :mod:`stages.antialias`): pixels with at least one virtual
   sub-pixel are supersampled ``supersample`` x ``supersample``, the differential rendering
   done per sub-pixel, the indirect light taken at the pixel's centre.
+
+The objects themselves (mesh, albedo, placement, their BVHs) are :mod:`stages.inserted_object`;
+this module composes the update and re-exports the names of both.
 
 =========================  ============================================================
 ``shadow_rays``            shadow rays per changed pixel (the oracle's most); at
@@ -38,744 +41,90 @@ an albedo and a placement) recomputes only what they change:
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 
-from stages.antialias import interpolate_faces, shade_objects
-from stages.pixel_data import (
-    LightModel,
-    adaptive_direct_change,
-    check_points,
-    direct_change,
-    direct_one_sample,
-    direct_visibility,
+from stages.antialias import shade_objects
+from stages.inserted_object import (
+    LOOSE_BOX_FILL,
+    InsertedObject,
+    InsertionError,
+    bounding_spheres,
+    build_instances,
+    loose_box,
+    place_on_surface,
 )
-from stages.raycast import CompositeCaster, ObjectInstance, RayCaster
+from stages.insertion_indirect import (
+    GATHER_RAYS_PER_CHUNK,
+    MAX_SYSTEM_BYTES,
+    IndirectChange,
+    ObjectPatches,
+    SceneRadiosity,
+    indirect_change,
+    object_patches,
+    pixel_indirect_change,
+    vertex_average,
+)
+from stages.raycast import CompositeCaster, RayCaster
+from stages.shadow_rays import LightModel, adaptive_direct_change, direct_change
+
+__all__ = [
+    "GATHER_RAYS_PER_CHUNK",
+    "LOOSE_BOX_FILL",
+    "MAX_SYSTEM_BYTES",
+    "MIN_RADIANCE_FRACTION",
+    "IndirectChange",
+    "InsertedObject",
+    "InsertionError",
+    "InsertionResult",
+    "InsertionSettings",
+    "ObjectPatches",
+    "SceneRadiosity",
+    "build_instances",
+    "indirect_change",
+    "insert_objects",
+    "object_patches",
+    "pixel_indirect_change",
+    "place_on_surface",
+    "vertex_average",
+]
 
 logger = logging.getLogger(__name__)
 
 MIN_RADIANCE_FRACTION = 1e-3
 """The change threshold is relative to max(photo, this x the photo's mean)."""
 
-GATHER_RAYS_PER_CHUNK = 1 << 20
-"""Final-gather rays traced (and lit) per batch near the objects."""
 
-MAX_SYSTEM_BYTES = 2 << 30
-"""Largest dense joint radiosity system (real + object patches, float64) insertion builds."""
+def _candidates(hierarchy, objects: list[InsertedObject], lo, hi, cfg: InsertionSettings):
+    """The shaft query: the pixels whose direct light the objects may change."""
+    from stages.shafts import query_hierarchy
 
-LOOSE_BOX_FILL = 0.3
-"""An object filling less of its bounding box gets its triangles tested against shafts."""
-
-
-class InsertionError(ValueError):
-    """Bad input to object insertion (a mesh, an albedo, a placement, a mismatched array)."""
-
-
-@dataclass(frozen=True)
-class InsertedObject:
-    """A virtual object: a closed triangle mesh, a diffuse albedo and a placement.
-
-    Attributes
-    ----------
-    vertices : float64 (V, 3), object frame, metres
-    faces : int64 (F, 3); turned to face outward here if the mesh's signed volume is negative
-    albedo : float64 (3,), in [0, 1)
-    world_from_object : float64 (4, 4), affine
-    name : str
-    mesh_key : str, digest of the mesh (vertices and faces): BVHs are cached by it
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    albedo: np.ndarray
-    world_from_object: np.ndarray
-    name: str = "object"
-
-    def __post_init__(self) -> None:
-        v = np.asarray(self.vertices, dtype=np.float64)
-        f = np.asarray(self.faces)
-        where = f"object {self.name!r}"
-        if v.ndim != 2 or v.shape[1] != 3 or not np.isfinite(v).all():
-            raise InsertionError(f"{where}: vertices must be finite (V, 3), got {v.shape}")
-        if (
-            f.ndim != 2
-            or f.shape[1] != 3
-            or f.shape[0] == 0
-            or not np.issubdtype(f.dtype, np.integer)
-        ):
-            raise InsertionError(f"{where}: faces must be integer (F >= 1, 3), got {f.shape}")
-        if f.min() < 0 or f.max() >= v.shape[0]:
-            raise InsertionError(f"{where}: face indices outside [0, {v.shape[0]})")
-        a = np.asarray(self.albedo, dtype=np.float64).reshape(-1)
-        if a.shape != (3,) or not np.isfinite(a).all() or (a < 0).any() or (a >= 1).any():
-            raise InsertionError(f"{where}: albedo must be 3 values in [0, 1), got {self.albedo}")
-        m = np.asarray(self.world_from_object, dtype=np.float64)
-        if m.shape != (4, 4) or not np.isfinite(m).all() or not np.allclose(m[3], [0, 0, 0, 1]):
-            raise InsertionError(f"{where}: transform must be an affine 4x4 matrix, got {m}")
-        if abs(np.linalg.det(m[:3, :3])) < 1e-12:
-            raise InsertionError(f"{where}: transform is singular")
-        f = f.astype(np.int64)
-        # Turn the faces outward (positive signed volume, in world: det < 0 mirrors)
-        tri = v[f]
-        volume = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum() / 6
-        if volume * np.sign(np.linalg.det(m[:3, :3])) < 0:
-            f = f[:, ::-1].copy()
-        object.__setattr__(self, "vertices", v)
-        object.__setattr__(self, "faces", f)
-        object.__setattr__(self, "albedo", a)
-        object.__setattr__(self, "world_from_object", m)
-        object.__setattr__(self, "_world", v @ m[:3, :3].T + m[:3, 3])
-        digest = hashlib.blake2b(v.tobytes() + f.tobytes(), digest_size=16).hexdigest()
-        object.__setattr__(self, "mesh_key", digest)
-
-    def moved(self, world_from_object: np.ndarray) -> InsertedObject:
-        """The same object at another placement (its BVH, keyed by ``mesh_key``, is reused)."""
-        return InsertedObject(self.vertices, self.faces, self.albedo, world_from_object, self.name)
-
-    @property
-    def world_vertices(self) -> np.ndarray:
-        """float64 (V, 3), world metres."""
-        return self._world
-
-    @property
-    def world_triangles(self) -> np.ndarray:
-        """float64 (F, 3, 3), world metres, outward-facing."""
-        return self.world_vertices[self.faces]
-
-    @property
-    def world_box(self) -> tuple[np.ndarray, np.ndarray]:
-        v = self.world_vertices
-        return v.min(axis=0), v.max(axis=0)
-
-
-# ----------------------------------------------------------------------------------------
-# Indirect light: the objects join the radiosity system, solved incrementally
-
-
-@dataclass(frozen=True)
-class SceneRadiosity:
-    """The cached radiosity solution of the real scene that insertion updates.
-
-    Attributes
-    ----------
-    solution : :class:`stages.indirect.PatchSolution` (patches, B, E_indirect = F B,
-        reflectance, vertex averages, Embree BVH over the patches)
-    F : float (P, P), the form factors it was solved with
-    E_direct : float (P, 3), the patches' direct irradiance it was solved with
-    """
-
-    solution: object
-    F: np.ndarray
-    E_direct: np.ndarray
-
-    def __post_init__(self) -> None:
-        p = len(self.solution.patches)
-        if np.shape(self.F) != (p, p) or np.shape(self.E_direct) != (p, 3):
-            raise InsertionError(
-                f"radiosity cache: F must be ({p}, {p}) and E_direct ({p}, 3) for {p} patches, "
-                f"got {np.shape(self.F)}, {np.shape(self.E_direct)}"
-            )
-
-
-@dataclass(frozen=True)
-class ObjectPatches:
-    """The inserted objects' triangles (world frame) and the radiosity patches they form.
-
-    Every triangle is its own patch unless the objects have more than ``max_patches``
-    triangles: then each object's triangles are grouped, in Morton order of their centroids,
-    into patches of neighbouring triangles (one radiosity per group).
-
-    Attributes
-    ----------
-    triangles : float64 (K, 3, 3) metres; normals : float64 (K, 3) unit, outward
-    areas : float64 (K,) m^2; albedo : float64 (K, 3)
-    start : int64 (M + 1,): object m owns triangles start[m]:start[m+1] (its faces in order)
-    group : int64 (K,): the patch of each triangle; ``group_area`` (G,) m^2 and
-        ``group_albedo`` (G, 3) per patch
-    """
-
-    triangles: np.ndarray
-    normals: np.ndarray
-    areas: np.ndarray
-    albedo: np.ndarray
-    start: np.ndarray
-    group: np.ndarray
-    group_area: np.ndarray
-    group_albedo: np.ndarray
-
-    def __len__(self) -> int:
-        return int(self.areas.shape[0])
-
-    @property
-    def groups(self) -> int:
-        return int(self.group_area.shape[0])
-
-
-def _morton_groups(centroids: np.ndarray, n_groups: int) -> np.ndarray:
-    """Group labels (K,) in [0, n_groups): runs of the Morton order of the centroids."""
-    lo, hi = centroids.min(axis=0), centroids.max(axis=0)
-    q = ((centroids - lo) / np.maximum(hi - lo, 1e-12) * 1023).astype(np.uint64)
-    code = np.zeros(len(centroids), np.uint64)
-    for bit in range(10):
-        for axis in range(3):
-            code |= ((q[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
-    label = np.empty(len(centroids), np.int64)
-    for g, chunk in enumerate(np.array_split(np.argsort(code, kind="stable"), n_groups)):
-        label[chunk] = g
-    return label
-
-
-def object_patches(objects: list[InsertedObject], max_patches: int = 4000) -> ObjectPatches:
-    """The objects' triangles and patches (zero-area triangles are kept with area 0)."""
-    tri = np.concatenate([o.world_triangles for o in objects], axis=0)
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(cross, axis=1)
-    normals = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=length[:, None] > 0)
-    albedo = np.concatenate([np.repeat(o.albedo[None], len(o.faces), 0) for o in objects])
-    counts = [len(o.faces) for o in objects]
-    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    areas = 0.5 * length
-    K = int(start[-1])
-    group = np.arange(K)
-    if K > max_patches:
-        # Group each object's triangles, as many groups as its share of the budget
-        group = np.empty(K, np.int64)
-        offset = 0
-        for m, n in enumerate(counts):
-            n_groups = max(1, min(n, int(max_patches * n / K)))
-            sl = slice(start[m], start[m + 1])
-            group[sl] = offset + _morton_groups(tri[sl].mean(axis=1), n_groups)
-            offset += n_groups
-    n_groups = int(group.max()) + 1
-    group_area = np.bincount(group, weights=areas, minlength=n_groups)
-    first = np.unique(group, return_index=True)[1]
-    return ObjectPatches(tri, normals, areas, albedo, start, group, group_area, albedo[first])
-
-
-def _group_mean(op: ObjectPatches, values: np.ndarray) -> np.ndarray:
-    """Area-weighted mean (G, C) over each object patch of per-triangle values (K, C)."""
-    w = op.areas[:, None] * values
-    out = np.stack(
-        [
-            np.bincount(op.group, weights=w[:, c], minlength=op.groups)
-            for c in range(values.shape[1])
-        ],
-        axis=1,
+    use_tris = cfg.triangle_test == "always" or (
+        cfg.triangle_test == "auto" and any(loose_box(o) for o in objects)
     )
-    return out / np.maximum(op.group_area, 1e-300)[:, None]
-
-
-def vertex_average(faces: np.ndarray, areas: np.ndarray, values: np.ndarray, n_vertices: int):
-    """Area-weighted average of per-face values (F, C) at the vertices, float64 (V, C)."""
-    w = np.repeat(np.asarray(areas, dtype=np.float64), 3)
-    idx = np.asarray(faces).ravel()
-    total = np.bincount(idx, weights=w, minlength=n_vertices)
-    vals = np.repeat(np.asarray(values, dtype=np.float64), 3, axis=0)
-    out = np.stack(
-        [
-            np.bincount(idx, weights=w * vals[:, c], minlength=n_vertices)
-            for c in range(vals.shape[1])
-        ],
-        axis=1,
-    )
-    return np.divide(out, total[:, None], out=np.zeros_like(out), where=total[:, None] > 0)
-
-
-@dataclass(frozen=True)
-class IndirectChange:
-    """The change of indirect light the objects make, from the incrementally solved system.
-
-    Attributes
-    ----------
-    B_object : float64 (G, 3), radiosity of the object patches
-    dB : float64 (P, 3), change of the real patches' radiosity
-    S_vertex, O_vertex : float64 (P_v, 3) at the real patches' vertices: the change of
-        indirect irradiance from the changed radiosity seen as before (``F dB``) and from the
-        objects themselves (what they reflect minus what they hide)
-    O_stderr : float64 (P, 3), standard error of the patches' object term
-    E_indirect_new_vertex : float64 (P_v, 3), the real patches' indirect irradiance with the
-        objects, at the vertices
-    E_object_indirect : list of float64 (V_m, 3): each object's indirect irradiance at its
-        vertices (gathered), and ``E_object_stderr`` per patch (K, 3)
-    E_object_direct : float64 (K, 3), mean direct irradiance of the object patches, and
-        ``E_object_direct_corner`` (K, 3 corners, 3) near each corner (for interpolation)
-    figures : dict (rays, patches shadowed, solver iterations and error bound, seconds)
-    """
-
-    B_object: np.ndarray
-    dB: np.ndarray
-    S_vertex: np.ndarray
-    O_vertex: np.ndarray
-    O_stderr: np.ndarray
-    E_indirect_new_vertex: np.ndarray
-    E_object_indirect: list
-    E_object_stderr: np.ndarray
-    E_object_direct: np.ndarray
-    E_object_direct_corner: np.ndarray
-    figures: dict
-
-
-def indirect_change(
-    radiosity: SceneRadiosity,
-    objects: list[InsertedObject],
-    instances: list[ObjectInstance],
-    light: LightModel,
-    scene: RayCaster,
-    *,
-    rng: np.random.Generator,
-    object_rays: int = 64,
-    patch_points: int = 16,
-    shadow_rays: int = 16,
-    ray_offset_m: float = 1e-4,
-    tol: float = 1e-5,
-    max_object_patches: int = 4000,
-) -> IndirectChange:
-    """Join the objects' patches to the cached radiosity system and solve the change.
-
-    1. From every object patch k, ``object_rays`` cosine-distributed rays (stratified points,
-       stratified directions) are cast at the real patches and the objects. A ray reaching
-       the front of real patch i gives F_ki (and F_ik = A_k F_ki / A_i by reciprocity); its
-       continuation through the object, cast at the real patches alone, names the patch j that
-       i saw along that line before: that share of F_ij is now hidden (G_ij, symmetric in
-       line space). F'_ij = F_ij - G_ij.
-    2. The real patches in the objects' light shadow (their shaft to the light box meets an
-       object's box) lose direct light: :func:`direct_change` at ``patch_points`` points each.
-       The object patches get their direct light with shadows from everything.
-    3. ``B' = rho' (E' + F' B')`` is solved by :func:`stages.radiosity.update_radiosity`
-       started from the cached solution.
-    4. The objects' indirect irradiance is gathered along the rays of step 1 (the light at a
-       real hit: its direct light by shadow rays plus its new indirect light, interpolated).
-
-    Returns
-    -------
-    IndirectChange
-    """
-    from stages.form_factors import stratified_triangle_points
-    from stages.patches import interpolate_at, vertex_radiosity
-    from stages.radiosity import update_radiosity
-    from stages.shafts import boxes_outside, make_shafts
-
-    t0 = time.perf_counter()
-    sol = radiosity.solution
-    patches = sol.patches
-    P = len(patches)
-    op = object_patches(objects, max_object_patches)
-    K, G_obj = len(op), op.groups
-    if (P + G_obj) ** 2 * 8 > MAX_SYSTEM_BYTES:
-        raise InsertionError(
-            f"the joint radiosity system of {P} patches and {G_obj} object patches needs "
-            f"{(P + G_obj) ** 2 * 8 / 2**30:.1f} GB: use larger patches or fewer object patches"
-        )
-    m = max(1, math.isqrt(int(object_rays)))
-    nh = m * m
-    eps = float(ray_offset_m)
-    pn = np.asarray(patches.normals, dtype=np.float64)
-    A_real = np.asarray(patches.areas, dtype=np.float64)
-
-    # 1. Rays from the object patches: what each sees, and what it hides from the real ones
-    y = stratified_triangle_points(op.triangles, m, rng).reshape(-1, 3)
-    owner = np.repeat(np.arange(K), nh)
-    ny = op.normals[owner]
-    d = _cosine_directions(ny, np.tile(np.arange(nh), K), m, rng)
-    o = y + eps * ny
-    with_objects = CompositeCaster(sol.caster, instances)
-    hits = with_objects.intersect(o, d)
-    geom, prim = hits.geom_id, hits.prim_id
-    real = np.flatnonzero((geom == 0) & (prim >= 0))
-    real = real[np.einsum("ij,ij->i", d[real], pn[prim[real]]) < 0]
-    onto = np.flatnonzero(geom > 0)
-    onto_k = op.start[geom[onto] - 1] + prim[onto]
-    front = np.einsum("ij,ij->i", d[onto], op.normals[onto_k]) < 0
-    onto, onto_k = onto[front], onto_k[front]
-    behind = sol.caster.intersect(y[real] - eps * ny[real], -d[real])
-    j = behind.prim_id
-    seen = j >= 0
-    seen[seen] = np.einsum("ij,ij->i", -d[real][seen], pn[j[seen]]) < 0
-    i_real = prim[real]
-    k_real = owner[real]
-    g_real = op.group[k_real]
-
-    # The changed form factors F' of the joint system (real patches first, then the
-    # object patches); each ray from triangle f of patch g weighs A_f / (nh A_g)
-    w_ray = op.areas / (nh * op.group_area[op.group])
-    F_new = np.zeros((P + G_obj, P + G_obj))
-    F_new[:P, :P] = radiosity.F
-    np.add.at(F_new, (P + g_real, i_real), w_ray[k_real])
-    np.add.at(F_new, (P + op.group[owner[onto]], P + op.group[onto_k]), w_ray[owner[onto]])
-    F_new[:P, P:] = F_new[P:, :P].T * op.group_area[None, :] / A_real[:, None]
-    g_w = op.areas[k_real[seen]] / (nh * A_real[i_real[seen]])
-    G = scipy.sparse.coo_matrix((g_w, (i_real[seen], j[seen])), shape=(P, P)).tocsr().tocoo()
-    F_new[G.row, G.col] = np.maximum(F_new[G.row, G.col] - G.data, 0.0)
-    G = G.tocsr()
-    rows = F_new.sum(axis=1)
-    over = rows > 1.0
-    F_new[over] /= rows[over, None]
-
-    # 2. Direct light: the real patches in the objects' light shadow, and the objects
-    tri_real = patches.vertices[patches.triangles]
-    lo_obj = np.array([o_.world_box[0] for o_ in objects])
-    hi_obj = np.array([o_.world_box[1] for o_ in objects])
-    ext = light.sampler.extent / 2
-    shafts = make_shafts(
-        tri_real.min(axis=1) - 2 * eps,
-        tri_real.max(axis=1) + 2 * eps,
-        light.sampler.position - ext - 2 * eps,
-        light.sampler.position + ext + 2 * eps,
-    )
-    shadowed = np.flatnonzero(~boxes_outside(shafts, lo_obj, hi_obj).all(axis=1))
-    dE_patch = np.zeros((P, 3))
-    mp = max(1, math.isqrt(int(patch_points)))
-    if shadowed.size:
-        x = stratified_triangle_points(tri_real[shadowed], mp, rng).reshape(-1, 3)
-        xn = np.repeat(pn[shadowed], mp * mp, axis=0)
-        keys = (1 << 40) + np.arange(x.shape[0])
-        dc = direct_change(x, xn, keys, shadow_rays, light, instances, scene, eps)
-        dE_patch[shadowed] = dc.dE.reshape(shadowed.size, mp * mp, 3).mean(axis=1)
-    everything = CompositeCaster(scene, instances)
-    # (at points near each corner, to interpolate over the face; their mean for the system)
-    near_corner = np.full((3, 3), 0.05) + 0.85 * np.eye(3)
-    yo = np.einsum("ab,kbc->kac", near_corner, op.triangles).reshape(-1, 3)
-    keys = (1 << 41) + np.arange(yo.shape[0])
-    E_corner = direct_visibility(
-        yo, np.repeat(op.normals, 3, axis=0), keys, shadow_rays, light, everything, eps
-    )[0].reshape(K, 3, 3)
-    E_obj = _group_mean(op, E_corner.mean(axis=1))
-
-    # 3. Solve the joint system from the cached solution
-    rho_new = np.concatenate([sol.reflectance, op.group_albedo], axis=0)
-    E_new = np.concatenate([np.asarray(radiosity.E_direct, np.float64) + dE_patch, E_obj])
-    upd = update_radiosity(sol.B, F_new, rho_new, E_new, tol=tol)
-    B_new = upd.solution.B
-    dB = B_new[:P] - sol.B
-    B_obj = B_new[P:]
-
-    # The change of the real patches' indirect irradiance: F dB + (objects' light - hidden)
-    S = np.asarray(radiosity.F, np.float64) @ dB
-    O = F_new[:P, P:] @ B_obj - G @ B_new[:P]
-    # Per-line spread of the object term: its Monte Carlo error per patch
-    line_dB = B_obj[g_real] - np.where(seen[:, None], B_new[j.clip(0)], 0.0)
-    w_line = op.areas[k_real] / (nh * A_real[i_real])
-    O_var = np.zeros((P, 3))
-    for c in range(3):
-        O_var[:, c] = np.bincount(i_real, weights=(w_line * line_dB[:, c]) ** 2, minlength=P)
-    S_vertex = vertex_radiosity(patches, S)
-    O_vertex = vertex_radiosity(patches, O)
-    E_ind_new_vertex = sol.E_indirect_vertex + S_vertex + O_vertex
-
-    # 4. Gather the objects' indirect light along the rays of step 1
-    value = np.zeros((owner.size, 3))
-    if real.size:
-        yh = o[real] + hits.t[real, None].astype(np.float64) * d[real]
-        E_dir_h = direct_one_sample(
-            yh, pn[i_real], (1 << 42) + np.arange(real.size), light, everything, eps
-        )
-        E_ind_h = interpolate_at(
-            patches,
-            i_real,
-            hits.u[real].astype(np.float64),
-            hits.v[real].astype(np.float64),
-            E_ind_new_vertex,
-        )
-        value[real] = sol.reflectance[i_real] * (E_dir_h + np.maximum(E_ind_h, 0.0))
-    value[onto] = B_obj[op.group[onto_k]]
-    per = value.reshape(K, nh, 3)
-    E_obj_ind = per.mean(axis=1)
-    E_obj_se = per.std(axis=1, ddof=1) / math.sqrt(nh) if nh > 1 else np.abs(E_obj_ind)
-    E_obj_ind_vertex = [
-        vertex_average(
-            obj.faces,
-            op.areas[op.start[k] : op.start[k + 1]],
-            E_obj_ind[op.start[k] : op.start[k + 1]],
-            len(obj.vertices),
-        )
-        for k, obj in enumerate(objects)
-    ]
-    figures = {
-        "object_triangles": K,
-        "object_patches": G_obj,
-        "object_rays": int(owner.size + real.size),
-        "patches_shadowed": int(shadowed.size),
-        "radiosity_iterations": int(upd.solution.iterations.max()),
-        "radiosity_error_bound": float(upd.solution.relative_error_bound.max()),
-        "seconds": time.perf_counter() - t0,
-    }
-    logger.info("indirect change: %s", figures)
-    return IndirectChange(
-        B_object=B_obj,
-        dB=dB,
-        S_vertex=S_vertex,
-        O_vertex=O_vertex,
-        O_stderr=np.sqrt(O_var),
-        E_indirect_new_vertex=E_ind_new_vertex,
-        E_object_indirect=E_obj_ind_vertex,
-        E_object_stderr=E_obj_se,
-        E_object_direct=E_obj,
-        E_object_direct_corner=E_corner,
-        figures=figures,
+    return query_hierarchy(
+        hierarchy,
+        lo,
+        hi,
+        [o.world_triangles for o in objects] if use_tris else None,
+        per_pixel=cfg.per_pixel_shafts,
+        max_fraction=cfg.max_candidate_fraction,
+        spheres=bounding_spheres(objects),
     )
 
 
-def _loose_box(obj: InsertedObject) -> bool:
-    """The object fills less than ``LOOSE_BOX_FILL`` of its world bounding box (volume of a
-    closed mesh by the divergence theorem; an open mesh counts as loose)."""
-    tri = obj.world_triangles
-    volume = abs(np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])).sum()) / 6
-    lo, hi = obj.world_box
-    return volume < LOOSE_BOX_FILL * float(np.prod(np.maximum(hi - lo, 1e-12)))
-
-
-def _bounding_spheres(objects: list[InsertedObject]) -> tuple[np.ndarray, np.ndarray]:
-    """Centres (M, 3) and radii (M,) of spheres around the objects (box centre, farthest
-    vertex), world metres."""
-    centres, radii = [], []
-    for obj in objects:
-        v = obj.world_vertices
-        c = 0.5 * (v.min(axis=0) + v.max(axis=0))
-        centres.append(c)
-        radii.append(float(np.linalg.norm(v - c, axis=1).max()))
-    return np.array(centres), np.array(radii)
-
-
-def _tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit tangents (N, 3), orthogonal to the unit normals (N, 3) and to each other."""
-    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    t1 = np.cross(normals, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return t1, np.cross(normals, t1)
-
-
-def _cosine_directions(normals, stratum, m, rng):
-    """Cosine-distributed unit directions (N, 3) about unit normals, jittered in stratum
-    (i, j) = divmod(stratum, m) of the unit square (Malley's method); pdf cos / pi."""
-    i, j = np.divmod(np.asarray(stratum), m)
-    u1 = (i + rng.random(i.shape[0])) / m
-    phi = (2.0 * math.pi / m) * (j + rng.random(i.shape[0]))
-    r, z = np.sqrt(u1), np.sqrt(np.maximum(1.0 - u1, 0.0))
-    t1, t2 = _tangent_frames(normals)
-    return (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2 + z[:, None] * normals
-
-
-def _cone_directions(axis, cos_max, m, rng):
-    """Uniform unit directions (N, 3) in cones about unit ``axis`` (N, 3), m x m strata."""
-    n = axis.shape[0]
-    i, j = np.divmod(np.arange(n) % (m * m), m)
-    u1 = (i + rng.random(n)) / m
-    u2 = (j + rng.random(n)) / m
-    cos_t = 1.0 - u1 * (1.0 - cos_max)
-    sin_t = np.sqrt(np.maximum(1.0 - cos_t**2, 0.0))
-    phi = 2.0 * math.pi * u2
-    t1, t2 = _tangent_frames(axis)
-    return (
-        (sin_t * np.cos(phi))[:, None] * t1
-        + (sin_t * np.sin(phi))[:, None] * t2
-        + (cos_t[:, None] * axis)
-    )
-
-
-def _gather_object_term(
-    xn,
-    nn,
-    to_c,
-    dist,
-    inside,
-    radius,
-    m_g,
-    change,
-    radiosity,
-    objects,
-    instances,
-    light,
-    scene,
-    rng,
-    ray_offset_m,
-):
-    """Final gather of the objects' term at Nn points: (Nn, 3) estimate, variance, rays."""
-    from stages.patches import interpolate_at
-
-    sol = radiosity.solution
-    patches = sol.patches
-    ng = m_g * m_g
-    rays = 0
-    M = len(objects)
-    Nn = xn.shape[0]
-    axis = to_c / np.maximum(dist, 1e-300)[..., None]  # (Nn, M, 3)
-    cos_max = np.sqrt(np.maximum(1.0 - (radius[None, :] / np.maximum(dist, 1e-300)) ** 2, 0.0))
-    hemi = inside  # (Nn, M): sample the hemisphere (cosine) instead of a cone
-    solid = 2.0 * math.pi * (1.0 - cos_max)
-    # Directions: (Nn, M, ng)
-    ax_r = np.repeat(axis.reshape(-1, 3), ng, axis=0)
-    cm_r = np.repeat(cos_max.reshape(-1), ng)
-    dirs = _cone_directions(ax_r, cm_r, m_g, rng)
-    h_r = np.repeat(hemi.reshape(-1), ng)
-    if h_r.any():
-        n_r = np.repeat(np.repeat(nn, M, axis=0), ng, axis=0)
-        dirs[h_r] = _cosine_directions(n_r[h_r], np.flatnonzero(h_r) % ng, m_g, rng)
-    pix = np.repeat(np.arange(Nn), M * ng)
-    cos_x = np.einsum("ij,ij->i", dirs, nn[pix])
-    # Balance heuristic over the objects' sampling densities
-    pdf = np.zeros(dirs.shape[0])
-    for k in range(M):
-        in_cone = np.einsum("ij,ij->i", dirs, axis[pix, k]) >= cos_max[pix, k]
-        p_k = np.where(
-            hemi[pix, k],
-            np.maximum(cos_x, 0.0) / math.pi,
-            in_cone / np.maximum(solid[pix, k], 1e-300),
-        )
-        pdf += p_k
-    g = np.zeros((dirs.shape[0], 3))
-    live = np.flatnonzero((cos_x > 0) & (pdf > 0))
-    o = xn[pix[live]] + ray_offset_m * nn[pix[live]]
-    dl = dirs[live]
-    with_objects = CompositeCaster(sol.caster, instances)
-    hits = with_objects.intersect(o, dl)
-    rays += live.size
-    op = object_patches(objects)
-    obj = np.flatnonzero(hits.geom_id > 0)
-    if obj.size:
-        gk = hits.geom_id[obj] - 1
-        kk = op.start[gk] + hits.prim_id[obj]
-        front = np.einsum("ij,ij->i", dl[obj], op.normals[kk]) < 0
-        obj, gk, kk = obj[front], gk[front], kk[front]
-    if obj.size:
-        everything = CompositeCaster(scene, instances)
-        keys = (1 << 43) + np.arange(obj.size)
-        # Light of the object point seen, interpolated over its face (direct + indirect)
-        hu, hv = hits.u[obj].astype(np.float64), hits.v[obj].astype(np.float64)
-        bary = np.stack([1.0 - hu - hv, hu, hv], axis=1)
-        E_y = np.einsum("na,nac->nc", bary, change.E_object_direct_corner[kk])
-        for k, ob in enumerate(objects):
-            sel = np.flatnonzero(gk == k)
-            if sel.size:
-                E_y[sel] += interpolate_faces(
-                    ob.faces, change.E_object_indirect[k], hits.prim_id[obj[sel]], hu[sel], hv[sel]
-                )
-        B_with = op.albedo[kk] * E_y
-        # ... and of the real point it hides, as lit with the objects present
-        back = sol.caster.intersect(o[obj], dl[obj])
-        j = back.prim_id
-        seen = j >= 0
-        seen[seen] = np.einsum("ij,ij->i", dl[obj][seen], patches.normals[j[seen]]) < 0
-        B_behind = np.zeros((obj.size, 3))
-        sj = np.flatnonzero(seen)
-        if sj.size:
-            yj = o[obj[sj]] + back.t[sj, None].astype(np.float64) * dl[obj[sj]]
-            E_ind_j = interpolate_at(
-                patches,
-                j[sj],
-                back.u[sj].astype(np.float64),
-                back.v[sj].astype(np.float64),
-                change.E_indirect_new_vertex,
-            )
-            E_dir_j = direct_one_sample(
-                yj, patches.normals[j[sj]], keys[sj], light, everything, ray_offset_m
-            )
-            B_behind[sj] = sol.reflectance[j[sj]] * (E_dir_j + np.maximum(E_ind_j, 0.0))
-        rays += obj.size + int(seen.sum())
-        r = live[obj]
-        g[r] = (B_with - B_behind) * (cos_x[r] / (math.pi * ng * pdf[r]))[:, None]
-    g = g.reshape(Nn, M, ng, 3)
-    var = (ng * g.var(axis=2, ddof=1)).sum(axis=1) if ng > 1 else (g**2).sum(axis=(1, 2))
-    return g.sum(axis=(1, 2)), var, rays
-
-
-def pixel_indirect_change(
-    points: np.ndarray,
-    normals: np.ndarray,
-    patch: np.ndarray,
-    patch_u: np.ndarray,
-    patch_v: np.ndarray,
-    change: IndirectChange,
-    radiosity: SceneRadiosity,
-    objects: list[InsertedObject],
-    instances: list[ObjectInstance],
-    light: LightModel,
-    scene: RayCaster,
-    *,
-    rng: np.random.Generator,
-    gather_rays: int = 64,
-    min_form_factor: float = 0.02,
-    max_gather_points: int = 200_000,
-    ray_offset_m: float = 1e-4,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """The change of indirect irradiance at surface points (pixels).
-
-    ``F dB`` is interpolated from the patches' vertices (it is as smooth as the cached
-    indirect light). The objects' own term (the light they reflect minus the light they hide)
-    is too, except at points that see an object under a form factor above
-    ``min_form_factor`` (bounding-sphere estimate): there it is final-gathered with
-    ``gather_rays`` rays per object, uniform in the cone of its bounding sphere (combined over
-    objects by the balance heuristic), each hit lit by shadow rays plus interpolated indirect
-    light, with and without the objects along the same direction. At most
-    ``max_gather_points`` points are gathered (those that see the objects largest).
-
-    Returns
-    -------
-    dE float64 (N, 3), its standard error (N, 3), bool (N,) the points gathered, rays cast.
-    """
-    from stages.patches import interpolate_at
-
-    x, nrm = check_points(points, normals)
-    N = x.shape[0]
-    sol = radiosity.solution
-    patches = sol.patches
-    patch = np.asarray(patch, dtype=np.int64)
-    on = np.flatnonzero(patch >= 0)
-    S = np.zeros((N, 3))
-    O = np.zeros((N, 3))
-    var = np.zeros((N, 3))
-    if on.size:
-        pu = np.asarray(patch_u, np.float64)[on]
-        pv = np.asarray(patch_v, np.float64)[on]
-        S[on] = interpolate_at(patches, patch[on], pu, pv, change.S_vertex)
-        O[on] = interpolate_at(patches, patch[on], pu, pv, change.O_vertex)
-        var[on] = change.O_stderr[patch[on]] ** 2
-
-    # Points close to an object: final-gather its term instead
-    centre, radius = _bounding_spheres(objects)
-    to_c = centre[None, :, :] - x[:, None, :]  # (N, M, 3)
-    dist = np.linalg.norm(to_c, axis=2)
-    inside = dist <= radius[None, :] * (1.0 + 1e-9)
-    ff = np.where(inside, 1.0, (radius[None, :] / np.maximum(dist, 1e-300)) ** 2)
-    above = (np.einsum("nmc,nc->nm", to_c, nrm) > -radius[None, :]) | inside
-    ff_seen = (ff * above).sum(axis=1)
-    near = np.flatnonzero(ff_seen > min_form_factor)
-    if near.size > max_gather_points:
-        # Over budget: gather where the objects are seen largest, interpolate elsewhere
-        near = np.sort(near[np.argpartition(-ff_seen[near], max_gather_points)[:max_gather_points]])
-    rays = 0
-    if near.size == 0 or gather_rays < 1:
-        return S + O, np.sqrt(var), np.zeros(N, bool), rays
-    m_g = max(1, math.isqrt(int(gather_rays)))
-    step = max(1, GATHER_RAYS_PER_CHUNK // (m_g * m_g * len(objects)))
-    for s0 in range(0, near.size, step):
-        idx = near[s0 : s0 + step]
-        O[idx], var[idx], r = _gather_object_term(
-            x[idx],
-            nrm[idx],
-            to_c[idx],
-            dist[idx],
-            inside[idx],
-            radius,
-            m_g,
-            change,
-            radiosity,
-            objects,
-            instances,
-            light,
-            scene,
-            rng,
-            ray_offset_m,
-        )
-        rays += r
-    gathered = np.zeros(N, bool)
-    gathered[near] = True
-    return S + O, np.sqrt(var), gathered, rays
+def _changed_enough(dL: np.ndarray, photo: np.ndarray, threshold: float) -> np.ndarray:
+    """bool (N,): pixels whose radiance changes by more than ``threshold`` x their photo value
+    (at least :data:`MIN_RADIANCE_FRACTION` x the photo's mean over them) in some channel."""
+    floor = MIN_RADIANCE_FRACTION * max(float(photo.mean()) if photo.size else 0.0, 1e-300)
+    a = np.abs(dL)
+    change = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+    scale = np.maximum(np.maximum(photo[:, 0], photo[:, 1]), photo[:, 2])
+    return change > threshold * np.maximum(scale, floor)
 
 
 # ----------------------------------------------------------------------------------------
@@ -849,21 +198,6 @@ class InsertionResult:
     figures: dict
 
 
-def build_instances(objects: list[InsertedObject], cache: dict | None = None):
-    """One :class:`ObjectInstance` per object, its BVH built once per mesh in its own frame
-    (``cache``: ``mesh_key`` -> RayCaster, reused when an object is only moved)."""
-    out = []
-    for obj in objects:
-        key = obj.mesh_key
-        caster = None if cache is None else cache.get(key)
-        if caster is None:
-            caster = RayCaster(obj.vertices, obj.faces)
-            if cache is not None:
-                cache[key] = caster
-        out.append(ObjectInstance(caster, obj.world_from_object))
-    return out
-
-
 def insert_objects(
     pixel_data,
     photo: np.ndarray,
@@ -906,7 +240,6 @@ def insert_objects(
         No objects, a photo or camera of another size than the Pixel Data Array.
     """
     from stages.antialias import footprint, pixels_touching_objects, resolve, trace_subpixels
-    from stages.shafts import query_hierarchy
 
     t_start = time.perf_counter()
     cfg = settings or InsertionSettings()
@@ -931,26 +264,13 @@ def insert_objects(
     t0 = time.perf_counter()
     lo = np.array([o.world_box[0] for o in objects])
     hi = np.array([o.world_box[1] for o in objects])
-    tris = [o.world_triangles for o in objects]
-    use_tris = cfg.triangle_test == "always" or (
-        cfg.triangle_test == "auto" and any(_loose_box(o) for o in objects)
-    )
-    q = query_hierarchy(
-        pixel_data.hierarchy,
-        lo,
-        hi,
-        tris if use_tris else None,
-        per_pixel=cfg.per_pixel_shafts,
-        max_fraction=cfg.max_candidate_fraction,
-        spheres=_bounding_spheres(objects),
-    )
-    cand = np.flatnonzero(q.mask.ravel())
-    x_c = np.asarray(point[cand], np.float64)
-    n_c = np.asarray(normal[cand], np.float64)
+    q = _candidates(pixel_data.hierarchy, objects, lo, hi, cfg)
+    cand = np.flatnonzero(q.mask.reshape(-1))
+    x_c = np.take(point, cand, axis=0).astype(np.float64, copy=False)
+    n_c = np.take(normal, cand, axis=0).astype(np.float64)
     if cfg.adaptive:
-        E_before = (
-            np.asarray(pixel_data.E_direct).reshape(-1, 3)[cand]
-            + np.asarray(pixel_data.E_indirect).reshape(-1, 3)[cand]
+        E_before = np.take(np.asarray(pixel_data.E_direct).reshape(-1, 3), cand, axis=0) + np.take(
+            np.asarray(pixel_data.E_indirect).reshape(-1, 3), cand, axis=0
         )
         dc = adaptive_direct_change(
             x_c,
@@ -1021,21 +341,25 @@ def insert_objects(
     seconds["indirect"] = time.perf_counter() - t0
 
     # Differential rendering of the real pixels: photo + (L_with - L_without)
-    rho_t = np.asarray(np.asarray(pixel_data.reflectance).reshape(-1, 3)[touched], np.float64)
-    dL_t = rho_t / math.pi * (dE_dir + dE_ind)
     flat_photo = photo.reshape(-1, 3)
-    photo_t = flat_photo[touched].astype(np.float64)
-    floor = MIN_RADIANCE_FRACTION * max(float(photo_t.mean()) if touched.size else 0.0, 1e-300)
-    big = np.abs(dL_t).max(axis=1) > cfg.change_threshold * np.maximum(photo_t.max(axis=1), floor)
-    big[np.searchsorted(touched, cand[dc.changed])] = True
+    rho_t = np.take(np.asarray(pixel_data.reflectance).reshape(-1, 3), touched, axis=0)
+    dL_t = rho_t.astype(np.float64) / math.pi * (dE_dir if radiosity is None else dE_dir + dE_ind)
+    photo_t = np.take(flat_photo, touched, axis=0).astype(np.float64, copy=False)
+    big = _changed_enough(dL_t, photo_t, cfg.change_threshold)
+    if radiosity is None:  # touched is cand
+        big |= dc.changed
+    else:
+        big[np.searchsorted(touched, cand[dc.changed])] = True
     composite = flat_photo.astype(np.float32)
     stderr = np.zeros((H * W, 3), np.float32)
     dL = np.zeros((H * W, 3), np.float32)
     changed = np.zeros(H * W, bool)
-    hit = touched[big]
+    keep = np.flatnonzero(big)
+    hit = np.take(touched, keep)
     changed[hit] = True
-    composite[hit] = photo_t[big] + dL_t[big]
-    stderr[hit] = (rho_t[big] / math.pi) * np.sqrt(var_E[big])
+    dL_hit = np.take(dL_t, keep, axis=0)
+    composite[hit] = np.take(photo_t, keep, axis=0) + dL_hit
+    stderr[hit] = np.take(rho_t, keep, axis=0) / math.pi * np.sqrt(np.take(var_E, keep, axis=0))
     dL[touched] = dL_t
 
     # Pixels showing an object: k x k sub-pixels, differential rendering per sub-pixel
@@ -1089,7 +413,8 @@ def insert_objects(
     seconds["antialias"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
 
-    err = stderr[changed].mean(axis=1) if changed.any() else np.zeros(1)
+    se = np.take(stderr, np.flatnonzero(changed), axis=0)
+    err = (se[:, 0] + se[:, 1] + se[:, 2]) / 3.0 if se.size else np.zeros(1)
     figures = {
         "seconds": seconds["total"],
         "seconds_by_phase": seconds,
@@ -1123,28 +448,3 @@ def insert_objects(
         dL=img(dL),
         figures=figures,
     )
-
-
-def place_on_surface(
-    point_in_world: np.ndarray, normal_in_world: np.ndarray, offset_m: float, yaw_deg: float
-) -> np.ndarray:
-    """``world_from_object`` of the bundle's ``place``: the object's origin ``offset_m`` above
-    the surface point along its unit normal, its +z along the normal, turned ``yaw_deg``
-    about it (yaw 0: its +x along the world axis least aligned with the normal, made
-    perpendicular)."""
-    p = np.asarray(point_in_world, np.float64).reshape(3)
-    z = np.asarray(normal_in_world, np.float64).reshape(3)
-    length = np.linalg.norm(z)
-    if not (np.isfinite(p).all() and np.isfinite(length) and length > 0):
-        raise InsertionError(f"place: point {p} and normal {z} must be finite, normal non-zero")
-    z = z / length
-    helper = np.eye(3)[int(np.argmin(np.abs(z)))]
-    x = helper - (helper @ z) * z
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    a = math.radians(float(yaw_deg))
-    x, y = math.cos(a) * x + math.sin(a) * y, -math.sin(a) * x + math.cos(a) * y
-    m = np.eye(4)
-    m[:3, :3] = np.stack([x, y, z], axis=1)
-    m[:3, 3] = p + float(offset_m) * z
-    return m

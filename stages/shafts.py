@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -44,6 +44,9 @@ MAX_PLANES = 12
 
 FALLBACK_LEVEL = 2
 """Levels at or below this (nodes of at most 4 x 4 leaf blocks) may stop culling early."""
+
+START_NODES = 64
+"""Below the root a query starts at the coarsest level with at least this many nodes."""
 
 PAIRS_PER_CHUNK = 200_000
 """Shaft-triangle pairs evaluated per NumPy batch (bounds temporary memory to ~100 MB)."""
@@ -74,9 +77,13 @@ class Shafts:
 
     def take(self, index: np.ndarray) -> Shafts:
         """The shafts at ``index`` (an integer or boolean index array)."""
-        return Shafts(
-            self.box_min[index], self.box_max[index], self.normal[index], self.offset[index]
-        )
+        index = np.asarray(index)
+        if index.dtype == bool:
+            index = np.flatnonzero(index)
+        return Shafts(*(np.take(a, index, axis=0) for a in self._arrays()))
+
+    def _arrays(self) -> tuple[np.ndarray, ...]:
+        return self.box_min, self.box_max, self.normal, self.offset
 
     @property
     def plane_count(self) -> np.ndarray:
@@ -123,35 +130,40 @@ def make_shafts(
     n = a_lo.shape[0]
     b_lo = np.broadcast_to(b_lo, (n, 3))
     b_hi = np.broadcast_to(b_hi, (n, 3))
-    ext_a = (a_lo, a_hi)  # side 0: min faces, side 1: max faces
-    ext_b = (b_lo, b_hi)
+    ext_a = np.stack([a_lo, a_hi])  # side 0: min faces, side 1: max faces; (2, n, 3)
+    ext_b = np.stack([b_lo, b_hi])
     # Which box alone bounds each face of the union box (neither on a tie)
-    a_owns = (a_lo < b_lo, a_hi > b_hi)
-    b_owns = (b_lo < a_lo, b_hi > a_hi)
+    a_owns = np.stack([a_lo < b_lo, a_hi > b_hi])
+    b_owns = np.stack([b_lo < a_lo, b_hi > a_hi])
+    # All 12 slots at once, (12, n): a plane joins the edges (face i of one box, face j of
+    # the other)
+    i, j, si, sj = _SLOT_I, _SLOT_J, _SLOT_SI, _SLOT_SJ
+    need = (a_owns[si, :, i] & b_owns[sj, :, j]) | (b_owns[si, :, i] & a_owns[sj, :, j])
+    p_i, p_j = ext_a[si, :, i], ext_a[sj, :, j]
+    ni = ext_b[sj, :, j] - p_j
+    nj = p_i - ext_b[si, :, i]
+    # Orient it outward: towards the corner's side on both axes
+    flip = ni * (2 * si - 1)[:, None] + nj * (2 * sj - 1)[:, None] < 0
+    ni = np.where(flip, -ni, ni)
+    nj = np.where(flip, -nj, nj)
+    length = np.hypot(ni, nj)
+    need &= length > 0
+    scale = np.divide(1.0, length, out=np.zeros_like(length), where=need)
+    slots = np.arange(MAX_PLANES)
     normal = np.zeros((n, MAX_PLANES, 3))
-    offset = np.zeros((n, MAX_PLANES))
-    slot = 0
-    for i, j in AXIS_PAIRS:
-        for si in (0, 1):
-            for sj in (0, 1):
-                # A plane joins the edges (face i of one box, face j of the other)
-                need = (a_owns[si][:, i] & b_owns[sj][:, j]) | (b_owns[si][:, i] & a_owns[sj][:, j])
-                p_i, p_j = ext_a[si][:, i], ext_a[sj][:, j]
-                dx = ext_b[si][:, i] - p_i
-                dy = ext_b[sj][:, j] - p_j
-                ni, nj = dy, -dx
-                # Orient it outward: towards the corner's side on both axes
-                flip = ni * (2 * si - 1) + nj * (2 * sj - 1) < 0
-                ni = np.where(flip, -ni, ni)
-                nj = np.where(flip, -nj, nj)
-                length = np.hypot(ni, nj)
-                need &= length > 0
-                scale = np.divide(1.0, length, out=np.zeros(n), where=need)
-                normal[:, slot, i] = ni * scale
-                normal[:, slot, j] = nj * scale
-                offset[:, slot] = (ni * p_i + nj * p_j) * scale
-                slot += 1
+    normal[:, slots, _SLOT_I] = (ni * scale).T
+    normal[:, slots, _SLOT_J] = (nj * scale).T
+    offset = np.ascontiguousarray(((ni * p_i + nj * p_j) * scale).T)
     return Shafts(np.minimum(a_lo, b_lo), np.maximum(a_hi, b_hi), normal, offset)
+
+
+_SLOT_I, _SLOT_J, _SLOT_SI, _SLOT_SJ = (
+    np.array(c)
+    for c in zip(
+        *[(i, j, si, sj) for i, j in AXIS_PAIRS for si in (0, 1) for sj in (0, 1)], strict=True
+    )
+)
+"""Axis pair and corner sides of each of the MAX_PLANES plane slots of a shaft."""
 
 
 def _as_box_list(box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -247,6 +259,9 @@ class ShaftHierarchy:
     points : float64 (H, W, 3), the pixels' points (read only where ``valid``)
     valid : bool (H, W), pixels that see geometry
     pad_m : float, padding of every pixel's point into a box, metres
+
+    The node shafts of the levels above the leaves and the count of valid pixels are made on
+    the first query and kept (:meth:`level_shafts`): a query then only indexes them.
     """
 
     shape: tuple[int, int]
@@ -258,6 +273,31 @@ class ShaftHierarchy:
     points: np.ndarray
     valid: np.ndarray
     pad_m: float
+    _cache: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def level_shafts(self, k: int) -> Shafts:
+        """The shafts to the light of every node of level k (flat, row-major; an empty node
+        gets the shaft of the point 0, which a query never reads: it skips empty nodes).
+        Kept for the levels above the leaves: at most a third of the nodes, ~430 bytes each
+        (~2 bytes per pixel with 8 x 8 leaves)."""
+        shafts = self._cache.get(("shafts", k))
+        if shafts is None:
+            lo = self.level_min[k].reshape(-1, 3)
+            hi = self.level_max[k].reshape(-1, 3)
+            live = lo[:, 0] <= hi[:, 0]
+            lo, hi = np.where(live[:, None], lo, 0.0), np.where(live[:, None], hi, 0.0)
+            shafts = make_shafts(lo, hi, self.light_min, self.light_max)
+            if k > 0:
+                self._cache[("shafts", k)] = shafts
+        return shafts
+
+    @property
+    def valid_pixels(self) -> int:
+        """Pixels that see geometry."""
+        count = self._cache.get("valid")
+        if count is None:
+            count = self._cache["valid"] = int(np.count_nonzero(self.valid))
+        return count
 
     @property
     def levels(self) -> int:
@@ -372,7 +412,8 @@ class ShaftQuery:
     mask : bool (H, W): pixels whose direct light the objects may change
     shafts_tested : int: box tests of node (and pixel) shafts
     triangle_tests : int: shaft-triangle tests
-    tested_per_level : tuple of int, root first; the last entry is the pixel level
+    tested_per_level : tuple of int, per level walked (root first; see ``_walk``); the last
+        entry is the pixel level
     leaf_blocks : int: leaf blocks the objects' geometry meets
     seconds : float
     fallback : bool: culling stopped early (most of the image may change)
@@ -408,6 +449,25 @@ def _children(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]):
     c = (2 * cols[:, None] + np.array([0, 1, 0, 1])).ravel()
     keep = (r < shape[0]) & (c < shape[1])
     return r[keep], c[keep]
+
+
+def _walk(hierarchy: ShaftHierarchy) -> list[int]:
+    """The levels a query tests, root first: the root (a far object costs one test), then
+    from the coarsest level of at least :data:`START_NODES` nodes down to the leaves (a
+    level of few nodes costs a query as much as one of many)."""
+    top = hierarchy.levels - 1
+    start = next(
+        (k for k in range(top - 1, -1, -1) if hierarchy.level_min[k][..., 0].size >= START_NODES),
+        0,
+    )
+    return [top, *range(min(start, top - 1), -1, -1)] if top > 0 else [0]
+
+
+def _all_nodes(hierarchy: ShaftHierarchy, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column indices of every node of level k."""
+    h, w = hierarchy.level_min[k].shape[:2]
+    rows, cols = np.divmod(np.arange(h * w), w)
+    return rows, cols
 
 
 def _object_list(object_min, object_max, triangles):
@@ -482,13 +542,22 @@ def query_hierarchy(
     tri_tests = 0
     rows = np.zeros(1, np.int64)
     cols = np.zeros(1, np.int64)
-    n_valid = int(np.count_nonzero(hierarchy.valid))
-    for k in range(hierarchy.levels - 1, -1, -1):
-        lo = hierarchy.level_min[k][rows, cols]
-        hi = hierarchy.level_max[k][rows, cols]
-        live = lo[:, 0] <= hi[:, 0]
-        rows, cols, lo, hi = rows[live], cols[live], lo[live], hi[live]
-        shafts = make_shafts(lo, hi, hierarchy.light_min, hierarchy.light_max)
+    n_valid = hierarchy.valid_pixels
+    top = hierarchy.levels - 1
+    for k in _walk(hierarchy):
+        w_k = hierarchy.level_min[k].shape[1]
+        node = rows * w_k + cols
+        lo = np.take(hierarchy.level_min[k].reshape(-1, 3), node, axis=0)
+        live = np.flatnonzero(
+            lo[:, 0] <= np.take(hierarchy.level_max[k].reshape(-1, 3)[:, 0], node)
+        )
+        rows, cols, node = np.take(rows, live), np.take(cols, live), np.take(node, live)
+        if k > 0:
+            shafts = hierarchy.level_shafts(k).take(node)
+        else:
+            lo = np.take(lo, live, axis=0)
+            hi = np.take(hierarchy.level_max[k].reshape(-1, 3), node, axis=0)
+            shafts = make_shafts(lo, hi, hierarchy.light_min, hierarchy.light_max)
         passed = ~boxes_outside(shafts, lo_obj, hi_obj)  # (nodes, objects)
         tested.append(int(rows.size))
         hit = passed.any(axis=1)
@@ -510,7 +579,10 @@ def query_hierarchy(
                     seconds=time.perf_counter() - t0,
                     fallback=True,
                 )
-        if k > 0:
+        if k == top and k > 0 and rows.size:
+            # Past the root: every node of the first level walked (its descendants there)
+            rows, cols = _all_nodes(hierarchy, _walk(hierarchy)[1])
+        elif k > 0:
             rows, cols = _children(rows, cols, hierarchy.level_min[k - 1].shape[:2])
     leaf_shafts = shafts.take(hit)
 
@@ -551,23 +623,30 @@ def query_hierarchy(
         pu = (cols[:, None] * b + du[None]).ravel()
         leaf = np.repeat(np.arange(rows.size), b * b)
         keep = (pv < H) & (pu < W)
-        pv, pu, leaf = pv[keep], pu[keep], leaf[keep]
-        keep = hierarchy.valid[pv, pu]
-        pv, pu, leaf = pv[keep], pu[keep], leaf[keep]
-        x = np.asarray(hierarchy.points[pv, pu], dtype=np.float64)
-        hit = np.zeros(pv.size, bool)
+        flat = pv * W + pu
+        keep[keep] = hierarchy.valid.reshape(-1)[flat[keep]]
+        keep = np.flatnonzero(keep)
+        flat, leaf = np.take(flat, keep), np.take(leaf, keep)
+        # The points as 3 contiguous coordinate rows (the tests run column by column)
+        x = np.take(np.asarray(hierarchy.points).reshape(-1, 3), flat, axis=0).T.copy()
+        hit = np.zeros(flat.size, bool)
         for m in range(n_obj):
-            sel = np.flatnonzero(nonempty[leaf, m] & ~hit)
+            sel = np.flatnonzero(np.take(nonempty[:, m], leaf) & ~hit)
             if sel.size == 0:
                 continue
             tested.append(int(sel.size))
-            inside = _segment_meets_box(
-                x[sel], clip_lo[leaf[sel], m], clip_hi[leaf[sel], m], hierarchy
-            )
+            x_m = np.take(x, sel, axis=1)
             if spheres is not None:
-                inside &= _sphere_meets_shaft(x[sel], spheres[0][m], spheres[1][m], hierarchy)
-            hit[sel] = inside
-        mask[pv[hit], pu[hit]] = True
+                near = _sphere_meets_shaft(x_m, spheres[0][m], spheres[1][m], hierarchy)
+                sel, x_m = np.compress(near, sel), np.compress(near, x_m, axis=1)
+            inside = _segment_meets_box(
+                x_m,
+                np.take(clip_lo[:, m], np.take(leaf, sel), axis=0),
+                np.take(clip_hi[:, m], np.take(leaf, sel), axis=0),
+                hierarchy,
+            )
+            hit[sel[inside]] = True
+        mask.reshape(-1)[flat[hit]] = True
     seconds = time.perf_counter() - t0
     result = ShaftQuery(
         mask=mask,
@@ -593,21 +672,29 @@ def _segment_meets_box(points, lo, hi, hierarchy: ShaftHierarchy) -> np.ndarray:
     A point of that hull is p + t (l - p) with l in the light's box, i.e. within t x (the
     box's half-size) of the segment from p to the box's centre, per axis: so the hull meets
     the box only if that segment meets the box grown by the light's half-size (and the
-    points' padding). A slab test per point (a pixel's shaft, conservatively, in ~20 passes).
+    points' padding). A slab test per point (a pixel's shaft, conservatively), one axis at a
+    time on ``points`` given as coordinate rows (3, N).
     """
     lc = 0.5 * (hierarchy.light_min + hierarchy.light_max)
     grow = 0.5 * (hierarchy.light_max - hierarchy.light_min) + hierarchy.pad_m
-    d = lc - points
-    lo_g, hi_g = lo - grow - points, hi + grow - points
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t0, t1 = lo_g / d, hi_g / d
-    flat = np.abs(d) < 1e-300  # the segment is parallel to this slab: inside it or not
-    t_near = np.where(
-        flat, np.where((lo_g <= 0) & (hi_g >= 0), -np.inf, np.inf), np.minimum(t0, t1)
-    )
-    t_far = np.where(flat, np.where((lo_g <= 0) & (hi_g >= 0), np.inf, -np.inf), np.maximum(t0, t1))
-    enter = np.maximum(t_near.max(axis=1), 0.0)
-    leave = np.minimum(t_far.min(axis=1), 1.0)
+    n = points.shape[1]
+    enter = np.zeros(n)
+    leave = np.ones(n)
+    for a in range(3):
+        p = points[a]
+        d = lc[a] - p
+        lo_g = lo[:, a] - grow[a] - p
+        hi_g = hi[:, a] + grow[a] - p
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = lo_g / d, hi_g / d
+        near, far = np.minimum(t0, t1), np.maximum(t0, t1)
+        flat = np.abs(d) < 1e-300  # the segment is parallel to this slab: inside it or not
+        if flat.any():
+            inside = (lo_g[flat] <= 0) & (hi_g[flat] >= 0)
+            near[flat] = np.where(inside, -np.inf, np.inf)
+            far[flat] = np.where(inside, np.inf, -np.inf)
+        np.maximum(enter, near, out=enter)
+        np.minimum(leave, far, out=leave)
     return (enter <= leave) & (lo[:, 0] <= hi[:, 0])
 
 
@@ -616,17 +703,16 @@ def _sphere_meets_shaft(points, centre, radius, hierarchy: ShaftHierarchy) -> np
 
     A point of that hull is within t x h of the segment from the point to the box's centre
     (h: the box's half-diagonal, t in [0, 1] along the segment), so the sphere can meet it
-    only if its centre lies within radius + h + pad of that segment.
+    only if its centre lies within radius + h + pad of that segment. ``points`` are
+    coordinate rows (3, N).
     """
     lc = 0.5 * (hierarchy.light_min + hierarchy.light_max)
     h = 0.5 * float(np.linalg.norm(hierarchy.light_max - hierarchy.light_min))
-    d = lc - points
-    length2 = np.einsum("ij,ij->i", d, d)
-    t = np.clip(
-        np.einsum("ij,ij->i", np.asarray(centre) - points, d) / np.maximum(length2, 1e-300),
-        0.0,
-        1.0,
-    )
-    closest = points + t[:, None] * d
-    gap = np.linalg.norm(closest - centre, axis=1)
-    return gap <= radius + h + 2.0 * hierarchy.pad_m
+    centre = np.asarray(centre, dtype=np.float64)
+    d = [lc[a] - points[a] for a in range(3)]
+    c = [centre[a] - points[a] for a in range(3)]
+    length2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    t = (c[0] * d[0] + c[1] * d[1] + c[2] * d[2]) / np.maximum(length2, 1e-300)
+    np.clip(t, 0.0, 1.0, out=t)
+    gap2 = sum((t * d[a] - c[a]) ** 2 for a in range(3))
+    return gap2 <= (radius + h + 2.0 * hierarchy.pad_m) ** 2

@@ -1,4 +1,5 @@
-"""Tests of object insertion (stages.insertion, stages.pixel_data, stages.antialias).
+"""Tests of object insertion (stages.insertion, stages.pixel_data, stages.shadow_rays,
+stages.antialias).
 
 The main test inserts the example room's sphere with the room's TRUE light (truth.json: a
 Mitsuba spot) and TRUE reflectances and compares the composite with Mitsuba's own render of
@@ -16,9 +17,10 @@ import pytest
 import scipy.ndimage as ndi
 import trimesh
 
+import stages.shadow_rays as shadow_rays_module
 from stages.antialias import SubpixelHits, resolve
 from stages.cameras import load_cameras
-from stages.direct_light import direct_irradiance
+from stages.direct_light import LightSampler, direct_irradiance
 from stages.form_factors import form_factors, stratified_triangle_points
 from stages.goniometric import Goniometric
 from stages.imageio import read_image
@@ -33,17 +35,17 @@ from stages.insertion import (
 )
 from stages.mesh_io import load_polygon_mesh
 from stages.patches import make_patches
-from stages.pixel_data import (
-    LightModel,
-    direct_change,
-    load_pixel_data,
-    make_light,
-    pixel_data_from_render,
-    save_pixel_data,
-)
+from stages.pixel_data import load_pixel_data, pixel_data_from_render, save_pixel_data
 from stages.radiosity import solve_radiosity
 from stages.raycast import CompositeCaster, RayCaster
 from stages.render_view import render_view
+from stages.shadow_rays import (
+    LightModel,
+    direct_change,
+    direct_visibility,
+    light_sample_index,
+    make_light,
+)
 
 PATCH_SIZE_M = 1.0  # coarse patches keep the fixture fast; the gathers carry the detail
 RAY_OFFSET_M = 1e-4
@@ -232,6 +234,64 @@ def test_direct_change_is_the_difference_of_two_direct_renders(room, uniform):
     np.testing.assert_allclose(d.dE, E_with - E_without, rtol=0, atol=tol)
     assert (d.dE[~d.changed] == 0).all() and (d.stderr[~d.changed] == 0).all()
     assert d.object_rays == idx.size * 16 and d.scene_rays < d.object_rays / 10
+
+
+@pytest.mark.parametrize("levels, per_cell", [(8, 8), (5, 3), (0, 1)])
+def test_light_sample_index_names_the_samplers_points(levels, per_cell):
+    """The flat indices the shadow-ray passes gather from are exactly the sampler's points,
+    for power-of-two and other sample counts, points per cell, and the large keys of
+    sub-pixels; a point light's only point is its position."""
+    rng = np.random.default_rng(4)
+    sampler = LightSampler(
+        np.array([1.0, 2.0, 2.5]), np.array([0.1, 0.06, 0.02]), levels, per_cell, rng
+    )
+    keys = np.concatenate([rng.integers(0, 10**6, 500), (1 << 46) + rng.integers(0, 10**6, 50)])
+    for n in sorted({1, 3, 16, 37, sampler.max_samples} & set(range(1, sampler.max_samples + 1))):
+        index = light_sample_index(sampler, n, keys)
+        assert index.shape == (keys.size, n)
+        np.testing.assert_array_equal(
+            sampler.points.reshape(-1, 3)[index], sampler.samples(n, keys)
+        )
+    point = LightSampler(np.array([1.0, 2.0, 2.5]), None, 4, 2, rng)
+    assert (light_sample_index(point, 1, keys) == 0).all()
+
+
+def test_direct_visibility_casts_segments_as_the_caster_would(room):
+    """The fused segment casts (scene, then each object in its frame) see what the
+    caster's own ``occluded`` sees: the same visibility from a wrapper that only has it."""
+    pd, light = room["pixel_data"], room["light"]
+    idx = np.flatnonzero(np.asarray(pd.valid).ravel())[::11]
+    x = np.asarray(pd.point).reshape(-1, 3)[idx]
+    n = np.asarray(pd.normal, np.float64).reshape(-1, 3)[idx]
+    both = CompositeCaster(room["scene"], build_instances([room["object"]]))
+
+    class OnlyOccluded:
+        def occluded(self, *args):
+            return both.occluded(*args)
+
+    fused = direct_visibility(x, n, idx, 8, light, both, RAY_OFFSET_M)
+    plain = direct_visibility(x, n, idx, 8, light, OnlyOccluded(), RAY_OFFSET_M)
+    assert fused[2] == plain[2] > 0
+    assert (fused[0] < direct_visibility(x, n, idx, 8, light, room["scene"], RAY_OFFSET_M)[0]).any()
+    np.testing.assert_allclose(fused[0], plain[0], rtol=0, atol=EXACT_TOL)
+    np.testing.assert_allclose(fused[1], plain[1], rtol=0, atol=EXACT_TOL)
+
+
+def test_direct_change_from_a_thread_of_its_own_pool(room):
+    """Called from a thread of the pool its chunks run on, direct_change runs them there
+    (it does not wait on the pool it occupies) and gives the same change."""
+    pd, light = room["pixel_data"], room["light"]
+    idx = np.flatnonzero(np.asarray(pd.valid).ravel())[::3]
+    x = np.asarray(pd.point).reshape(-1, 3)[idx]
+    n = np.asarray(pd.normal, np.float64).reshape(-1, 3)[idx]
+    args = (x, n, idx, 16, light, build_instances([room["object"]]), room["scene"], RAY_OFFSET_M)
+    jobs = [shadow_rays_module._POOL.submit(direct_change, *args) for _ in range(2)]
+    here = direct_change(*args)
+    for job in jobs:
+        there = job.result(timeout=120)
+        np.testing.assert_array_equal(there.dE, here.dE)
+        assert there.rays == here.rays
+    assert here.changed.sum() > 50
 
 
 def test_object_out_of_sight_and_light_leaves_the_photo(room):

@@ -185,3 +185,30 @@ def test_object_far_from_every_shaft_costs_one_test(room_view):
     )
     q = query_hierarchy(hierarchy, np.array([10.0, 10, 10]), np.array([11.0, 11, 11]))
     assert q.pixels == 0 and q.shafts_tested == 1
+
+
+def test_kept_level_shafts_are_the_node_shafts(room_view):
+    """The node shafts a hierarchy keeps after its first query are those of its node boxes,
+    and a second query (indexing the kept shafts) returns the same pixels."""
+    cam, _, points, _, hit = room_view
+    h = build_hierarchy(
+        points.reshape(cam.height, cam.width, 3),
+        hit.reshape(cam.height, cam.width),
+        np.array([1.2, 2.4, 2.45]),
+        np.full(3, 0.05),
+    )
+    lo, hi = np.array([1.0, 1.8, 0.4]), np.array([1.5, 2.3, 0.9])
+    first = query_hierarchy(h, lo, hi)
+    again = query_hierarchy(h, lo, hi)
+    assert first.pixels > 100 and np.array_equal(first.mask, again.mask)
+    for k in range(1, h.levels):
+        live = np.flatnonzero((h.level_min[k][..., 0] <= h.level_max[k][..., 0]).ravel())
+        kept = h.level_shafts(k).take(live)
+        fresh = make_shafts(
+            h.level_min[k].reshape(-1, 3)[live],
+            h.level_max[k].reshape(-1, 3)[live],
+            h.light_min,
+            h.light_max,
+        )
+        for name in ("box_min", "box_max", "normal", "offset"):
+            np.testing.assert_array_equal(getattr(kept, name), getattr(fresh, name))
