@@ -44,8 +44,12 @@ from embreex import mesh_construction, rtcore_scene
 
 logger = logging.getLogger(__name__)
 
-PARALLEL_MIN_RAYS = 256
-"""Batches of at least this many rays are split over the thread pool."""
+PARALLEL_MIN_RAYS = 16384
+"""Batches of at least this many rays are split over the thread pool (below it, handing
+chunks to threads costs more than it gains: measured on 2 cores, bench/raycast.py)."""
+
+MIN_CHUNK_RAYS = 8192
+"""The smallest chunk a parallel batch is split into."""
 
 CHUNKS_PER_THREAD = 4
 """Chunks per pool thread for a parallel batch (load balance between cores)."""
@@ -119,7 +123,7 @@ def _parallel_chunks(job: Callable[[slice], None], n: int) -> None:
     if n < PARALLEL_MIN_RAYS or threads == 1:
         job(slice(0, n))
         return
-    step = max(PARALLEL_MIN_RAYS // 2, -(-n // (threads * CHUNKS_PER_THREAD)))
+    step = max(MIN_CHUNK_RAYS, -(-n // (threads * CHUNKS_PER_THREAD)))
     for _ in _thread_pool().map(job, [slice(i, i + step) for i in range(0, n, step)]):
         pass
 
@@ -415,6 +419,33 @@ class RayCaster:
 
         _parallel_chunks(job, o.shape[0])
         return blocked
+
+    def occluded_segments(
+        self,
+        origins: np.ndarray,
+        directions: np.ndarray,
+        t_end: float | np.ndarray = 1.0,
+    ) -> np.ndarray:
+        """bool (N,): the mesh meets ``origin + t direction`` for some t in ``[0, t_end]``.
+
+        For callers that run their own threads over chunks of already checked rays (shadow
+        rays built from surface points and a light's box): cast serially in the calling
+        thread, directions not normalised (``t`` in units of each direction's length, so
+        ``t_end = 1`` ends the segment at ``origin + direction``), no per-ray checks.
+
+        Parameters
+        ----------
+        origins, directions : float (N, 3), this caster's frame; float32 C-contiguous
+            arrays are used as they are, others converted. Directions must be non-zero.
+        t_end : scalar or (N,), in units of each direction's length
+        """
+        o = np.ascontiguousarray(origins, dtype=np.float32)
+        d = np.ascontiguousarray(directions, dtype=np.float32)
+        if o.ndim != 2 or o.shape[1] != 3 or d.shape != o.shape:
+            raise RayCastError(
+                f"origins and directions must both be (N, 3), got {o.shape}, {d.shape}"
+            )
+        return self._cast_chunk(o, d, 0.0, t_end, "OCCLUDED")[0]
 
 
 def _unfilled_hits(n: int) -> Hits:

@@ -126,6 +126,23 @@ def test_dtype_and_direction_scale_do_not_change_hits():
     assert 0 < ref_blocked.sum() < len(origins)
 
 
+def test_occluded_segments_end_at_origin_plus_direction():
+    rng = np.random.default_rng(22)
+    vertices, faces = closed_box()
+    caster = RayCaster(vertices, faces)
+    origins = rng.uniform(-1.0, 1.0, (500, 3))
+    ends = rng.uniform(-2.2, 2.2, (500, 3))
+    seg = ends - origins
+    length = np.linalg.norm(seg, axis=1)
+    expected = caster.occluded(origins, seg, 0.0, length)
+    np.testing.assert_array_equal(caster.occluded_segments(origins, seg), expected)
+    half = caster.occluded_segments(origins.astype(np.float32), seg.astype(np.float32), 0.5)
+    np.testing.assert_array_equal(half, caster.occluded(origins, seg, 0.0, 0.5 * length))
+    assert 0 < expected.sum() < len(origins)
+    with pytest.raises(RayCastError, match="both be"):
+        caster.occluded_segments(origins, seg[:, :2])
+
+
 def test_occluded_agrees_with_intersect():
     rng = np.random.default_rng(13)
     vertices, faces = random_soup(rng)
