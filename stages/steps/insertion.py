@@ -69,7 +69,7 @@ class InsertParams(StageParams):
 
 @stage(
     name="insert_objects",
-    version="2",  # first implementation
+    version="3",  # fused shadow-ray chunks (float32 rounding moves a few sub-pixel rays)
     inputs={
         "request": "render.request",
         "pixel_data": "pixel_data",
