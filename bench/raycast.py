@@ -9,9 +9,11 @@ The same rays are cast both ways, side by side in one run (the calls alternate, 
 * 1e6 incoherent rays from random points in a closed, finely tessellated box with a sphere.
 
 Each row prints rays/second of bare ``scene.run`` on one thread (Embree's fast mode and its
-robust mode), of ``RayCaster`` (robust mode, float64 in/out, validation, normalisation,
-``tnear``/``tfar``, split over a thread pool of ``os.cpu_count()`` threads), the ratios and
-the CPU seconds of both (the wrapper's own cost, which machine load does not hide).
+robust mode, given float32 arrays), of ``RayCaster`` (robust mode, validation,
+normalisation, ``tnear``/``tfar``, split over a thread pool of ``os.cpu_count()`` threads)
+given the float64 rays the pipeline makes ("f64 in": the conversion to float32 included) and
+given the float32 arrays the bare call takes ("f32 in"), the ratios and the CPU seconds (the
+wrapper's own cost, which machine load does not hide).
 
 The goal ratio is against the bare call in the mode RayCaster uses (robust): the last block
 shows why RayCaster never uses the fast mode, counting the rays aimed exactly at shared edges
@@ -165,13 +167,16 @@ def compare_one(
             "fast": lambda: fast.cast(o32, d32, tfar32, w.query),
             "robust": lambda: robust.cast(o32, d32, tfar32, w.query),
             "ours": lambda: ours(w.origins, w.directions, 0.0, w.tfar),
+            "ours32": lambda: ours(o32, d32, 0.0, w.tfar),
         },
         repeats,
     )
     (wf, _), (wr, cr), (wo, co) = best["fast"], best["robust"], best["ours"]
+    w32, c32 = best["ours32"]
     print(
         f"{w.name:32s} {n:>9d} {n / wf / 1e6:8.2f} {n / wr / 1e6:8.2f} {n / wo / 1e6:8.2f}"
-        f" {wr / wo:9.2f} {wf / wo:8.2f}   {1e3 * cr:7.1f} {1e3 * co:7.1f}",
+        f" {wr / wo:9.2f} {wf / wo:8.2f} {n / w32 / 1e6:8.2f} {wr / w32:9.2f}"
+        f"   {1e3 * cr:7.1f} {1e3 * co:7.1f} {1e3 * c32:7.1f}",
         flush=True,
     )
 
@@ -217,11 +222,13 @@ def main() -> None:
     )
     print(
         f"{'rays':32s} {'n':>9s} {'bare':>8s} {'bare':>8s} {'RayCast':>8s}"
-        f" {'vs robust':>9s} {'vs fast':>8s}   {'CPU ms':>7s} {'CPU ms':>7s}"
+        f" {'vs robust':>9s} {'vs fast':>8s} {'RayCast':>8s} {'vs robust':>9s}"
+        f"   {'CPU ms':>7s} {'CPU ms':>7s} {'CPU ms':>7s}"
     )
     print(
-        f"{'':32s} {'':>9s} {'fast':>8s} {'robust':>8s} {'(pool)':>8s}"
-        f" {'(goal)':>9s} {'':>8s}   {'robust':>7s} {'ours':>7s}"
+        f"{'':32s} {'':>9s} {'fast':>8s} {'robust':>8s} {'f64 in':>8s}"
+        f" {'(goal)':>9s} {'':>8s} {'f32 in':>8s} {'':>9s}"
+        f"   {'robust':>7s} {'f64 in':>7s} {'f32 in':>7s}"
     )
     if (ROOM / "truth.json").is_file():
         vertices, faces, loads = room_workloads(not args.no_hd)
