@@ -51,7 +51,7 @@ chunks to threads costs more than it gains: measured on 2 cores, bench/raycast.p
 MIN_CHUNK_RAYS = 8192
 """The smallest chunk a parallel batch is split into."""
 
-CHUNKS_PER_THREAD = 4
+CHUNKS_PER_THREAD = 2
 """Chunks per pool thread for a parallel batch (load balance between cores)."""
 
 _pool: ThreadPoolExecutor | None = None
