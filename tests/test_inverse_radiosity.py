@@ -502,7 +502,15 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     fit = {"rms_distance_m": 0.004, "condition_number": 12.0, "lines": 3, "planes": 2}
     (dirs["lp"] / "light_position.json").write_text(
         json.dumps(
-            {"position": truth["light_position"], "extent": [0.02] * 3, "fit": fit, "source": "fit"}
+            {
+                "position": truth["light_position"],
+                "extent": [0.02] * 3,
+                "fit": fit,
+                "source": "fit+photometric",
+                "std_m": [0.01, 0.002, 0.03],
+                "covariance_m2": np.diag([1e-4, 4e-6, 9e-4]).tolist(),
+                "refinement": {"determined_directions": 2},
+            }
         )
     )
     (dirs["known"] / "known_reflectance.json").write_text(
@@ -535,6 +543,12 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     light = json.loads((out["light"] / "light.json").read_text())
     assert light["position"] == truth["light_position"]
     assert light["fit"]["condition_number"] == 12.0 and light["fit"]["lines"] == 3
+    assert light["position_uncertainty"] == {
+        "std_m": [0.01, 0.002, 0.03],
+        "covariance_m2": np.diag([1e-4, 4e-6, 9e-4]).tolist(),
+        "source": "fit+photometric",
+        "determined_directions": 2,
+    }
     frame = np.asarray(light["frame"])
     np.testing.assert_allclose(frame @ frame.T, np.eye(3), atol=1e-9)
     assert len(light["samples"]) == ctx.figures["samples"] > 10

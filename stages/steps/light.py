@@ -54,7 +54,7 @@ class InverseRadiosityParams(StageParams):
 
 @stage(
     name="inverse_radiosity",
-    version="2",  # first implementation
+    version="3",  # light.json carries the final position's uncertainty
     inputs={
         "patches": "patches",
         "patch_radiosity": "patch_radiosity",

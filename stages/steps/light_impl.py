@@ -226,7 +226,15 @@ def run_inverse_radiosity(ctx: StageContext) -> None:
     except InverseRadiosityError as exc:
         raise StageFailure(f"inverse_radiosity: {exc}") from None
     ctx.progress(0.9, "write light and materials")
-    write_light(ctx.output("light"), rec, patches, position, extent, light_pos.get("fit"))
+    write_light(
+        ctx.output("light"),
+        rec,
+        patches,
+        position,
+        extent,
+        light_pos.get("fit"),
+        position_uncertainty(light_pos),
+    )
     write_materials(ctx.output("materials"), rec, patches.polygon_names)
     names = patches.polygon_names
     ctx.figures.update(
@@ -248,7 +256,35 @@ def run_inverse_radiosity(ctx: StageContext) -> None:
     )
 
 
-def write_light(out: Path, rec, patches, position, extent, fit: dict | None) -> None:
+def position_uncertainty(light_pos: dict) -> dict | None:
+    """The final light position's error as ``light.json`` reports it (None if given).
+
+    ``std_m`` and ``covariance_m2`` (world axes, metres) of the answer the light_position
+    stage settled on, ``source`` (``fit`` or ``fit+photometric``) and, after the photometric
+    refinement, how many of the three directions the shadows determined.
+    """
+    if light_pos.get("std_m") is None:
+        return None
+    refinement = light_pos.get("refinement") or {}
+    out = {
+        "std_m": light_pos["std_m"],
+        "covariance_m2": light_pos.get("covariance_m2"),
+        "source": light_pos.get("source"),
+    }
+    if "determined_directions" in refinement:
+        out["determined_directions"] = refinement["determined_directions"]
+    return out
+
+
+def write_light(
+    out: Path,
+    rec,
+    patches,
+    position,
+    extent,
+    fit: dict | None,
+    uncertainty: dict | None = None,
+) -> None:
     """``light.json``, ``light.ies`` and ``goniometric.npz`` of a reconstruction."""
     from stages.photometry_ies import write_ies
 
@@ -277,6 +313,7 @@ def write_light(out: Path, rec, patches, position, extent, fit: dict | None) -> 
         fit_json.update({k: v for k, v in fit.items() if k not in fit_json})
     doc = {
         "position": [float(v) for v in position],
+        "position_uncertainty": uncertainty,
         "extent": None if extent is None else [float(v) for v in extent],
         "fit": fit_json,
         "samples": samples,
