@@ -5,7 +5,8 @@ The same rays are cast both ways, side by side in one run (the calls alternate, 
 
 * primary rays of its camera at 320x240 (the bundle's size) and at 1920x1080 (the same field
   of view), closest hits (``intersect``);
-* shadow rays from the 1920x1080 hit points to the light (``occluded``, ``tfar`` per ray);
+* shadow rays from the hit points to points in the light's 2 cm box (``occluded``, ``tfar``
+  per ray): 16 per pixel at 320x240, as the view render casts them, 1 per pixel at 1920x1080;
 * 1e6 incoherent rays from random points in a closed, finely tessellated box with a sphere.
 
 Each row prints rays/second of bare ``scene.run`` on one thread (Embree's fast mode and its
@@ -46,6 +47,8 @@ from stages.raycast import RayCaster  # noqa: E402
 
 ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
 RAY_OFFSET_M = 1e-4
+SHADOW_RAYS_PER_PIXEL = 16
+"""Shadow rays per pixel at the bundle's size (the view render's default)."""
 
 
 @dataclasses.dataclass
@@ -104,7 +107,8 @@ def room_workloads(hd: bool) -> tuple[np.ndarray, np.ndarray, list[Workload]]:
     caster = RayCaster(mesh.vertices, mesh.faces)
     sizes = [(cam.width, cam.height)] + ([(1920, 1080)] if hd else [])
     loads = []
-    for width, height in sizes:
+    rng = np.random.default_rng(2)
+    for (width, height), per_pixel in zip(sizes, (SHADOW_RAYS_PER_PIXEL, 1), strict=False):
         sx, sy = width / cam.width, height / cam.height
         fx, fy, cx, cy = (float(p) for p in cam.params[:4])
         scaled = dataclasses.replace(
@@ -112,23 +116,17 @@ def room_workloads(hd: bool) -> tuple[np.ndarray, np.ndarray, list[Workload]]:
         )
         o, d = scaled.pixel_rays(scaled.pixel_centers())
         loads.append(Workload(f"primary {width}x{height}", o, d, np.inf, "INTERSECT"))
-    hits = caster.intersect(o, d)
-    points = o[hits.hit] + hits.t[hits.hit, None].astype(float) * d[hits.hit]
-    normals = caster.face_normals[hits.prim_id[hits.hit]]
-    to_light = light - points
-    normals = np.where((np.einsum("ij,ij->i", normals, to_light) < 0)[:, None], -normals, normals)
-    so = points + RAY_OFFSET_M * normals
-    seg = light - so
-    dist = np.linalg.norm(seg, axis=1)
-    loads.append(
-        Workload(
-            f"shadow rays of {width}x{height}",
-            so,
-            seg / dist[:, None],
-            dist - RAY_OFFSET_M,
-            "OCCLUDED",
-        )
-    )
+        hits = caster.intersect(o, d)
+        points = o[hits.hit] + hits.t[hits.hit, None].astype(float) * d[hits.hit]
+        normals = caster.face_normals[hits.prim_id[hits.hit]]
+        to_light = light - points
+        flip = (np.einsum("ij,ij->i", normals, to_light) < 0)[:, None]
+        so = np.repeat(points + RAY_OFFSET_M * np.where(flip, -normals, normals), per_pixel, axis=0)
+        # Points in the light's box (the bundle's 2 cm extent), as the render's shadow rays
+        seg = light + rng.uniform(-0.01, 0.01, so.shape) - so
+        dist = np.linalg.norm(seg, axis=1)
+        name = f"shadow rays of {width}x{height}" + (f", {per_pixel}/px" if per_pixel > 1 else "")
+        loads.append(Workload(name, so, seg / dist[:, None], dist - RAY_OFFSET_M, "OCCLUDED"))
     return mesh.vertices, mesh.faces, loads
 
 

@@ -52,19 +52,24 @@ MAX_LEVELS = 20
 RAYS_PER_CHUNK = 1 << 20
 """Shadow rays cast per batch."""
 
-_MASK64 = np.uint64(0xFFFFFFFFFFFFFFFF)
-
 
 class DirectLightError(ValueError):
     """Bad input to the direct-light computation (shapes, NaN, intensities, sample counts)."""
 
 
-def _mix64(z: np.ndarray) -> np.ndarray:
-    """SplitMix64 finaliser on uint64 arrays: a fixed, well-spread hash."""
-    z = (z + np.uint64(0x9E3779B97F4A7C15)) & _MASK64
-    z = ((z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)) & _MASK64
-    z = ((z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)) & _MASK64
-    return z ^ (z >> np.uint64(31))
+def _mix64_inplace(z: np.ndarray, tmp: np.ndarray) -> None:
+    """SplitMix64's finaliser on uint64 ``z`` in place (``tmp``: scratch of z's shape): a
+    fixed, well-spread hash (uint64 arithmetic wraps modulo 2^64)."""
+    u64 = np.uint64
+    z += u64(0x9E3779B97F4A7C15)
+    np.right_shift(z, u64(30), out=tmp)
+    z ^= tmp
+    z *= u64(0xBF58476D1CE4E5B9)
+    np.right_shift(z, u64(27), out=tmp)
+    z ^= tmp
+    z *= u64(0x94D049BB133111EB)
+    np.right_shift(z, u64(31), out=tmp)
+    z ^= tmp
 
 
 class LightSampler:
@@ -152,16 +157,47 @@ class LightSampler:
         level, _ = self._cut(n)
         return np.ldexp(1.0, -level)
 
+    def sample_index(self, n: int, keys: np.ndarray) -> np.ndarray:
+        """Which precomputed point each cell of the size-n set gives each key, as flat indices.
+
+        A fixed hash of (key, cell) picks the finest cell under each cell and the point in
+        it: different keys (pixels, sub-pixels) get different points, the same key always
+        the same ones, nothing is re-randomised. Computed in place on one uint64 array.
+
+        Returns
+        -------
+        int64 (N, n): indices into ``points.reshape(-1, 3)`` (all 0 for a point light).
+        """
+        keys = np.asarray(keys, dtype=np.int64).reshape(-1)
+        if self.is_point:
+            return np.zeros((keys.size, n), np.int64)
+        level, cell = self._cut(n)
+        u64 = np.uint64
+        span = np.left_shift(1, self.levels - level).astype(u64)  # finest cells under each
+        salt = (level.astype(u64) << u64(40)) | cell.astype(u64)
+        h = np.multiply(keys.astype(u64)[:, None], u64(0x100000001B3)) ^ salt[None, :]
+        tmp = np.empty_like(h)
+        _mix64_inplace(h, tmp)
+        which = h.copy()
+        _mix64_inplace(which, tmp)
+        ppc = self.points_per_cell
+        if ppc & (ppc - 1) == 0:
+            which &= u64(ppc - 1)
+        else:
+            which %= u64(ppc)
+        h &= span - u64(1)  # h % span: spans are powers of two
+        h += cell.astype(u64) * span  # the finest cell (leaf)
+        h *= u64(ppc)
+        h += which
+        return h.view(np.int64)
+
     def samples(self, n: int, pixel_index: int | np.ndarray = 0) -> np.ndarray:
-        """One precomputed point per cell of the size-n jittered set.
+        """One precomputed point per cell of the size-n jittered set (see :meth:`sample_index`).
 
         Parameters
         ----------
         n : int, 1..max_samples
-        pixel_index : int or int array (N,)
-            Which precomputed point each cell gives is a fixed hash of (pixel_index, cell),
-            so different pixels (or sub-pixels) get different points, the same pixel always
-            the same ones, and nothing is re-randomised.
+        pixel_index : int or int array (N,): the keys of :meth:`sample_index`
 
         Returns
         -------
@@ -172,16 +208,8 @@ class LightSampler:
         idx = np.atleast_1d(idx)
         if self.is_point:
             out = np.broadcast_to(self.position, (idx.shape[0], n, 3)).copy()
-            return out[0] if scalar else out
-        level, cell = self._cut(n)
-        span = np.left_shift(1, self.levels - level)  # finest cells under each cell
-        key = (idx.astype(np.uint64)[:, None] * np.uint64(0x100000001B3)) ^ (
-            (level.astype(np.uint64) << np.uint64(40)) | cell.astype(np.uint64)
-        )[None, :]
-        h = _mix64(key & _MASK64)
-        leaf = cell * span + (h % span.astype(np.uint64)).astype(np.int64)
-        which = (_mix64(h) % np.uint64(self.points_per_cell)).astype(np.int64)
-        out = self.points[leaf, which]
+        else:
+            out = self.points.reshape(-1, 3)[self.sample_index(n, idx)]
         return out[0] if scalar else out
 
 

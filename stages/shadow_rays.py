@@ -143,53 +143,9 @@ def check_points(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, n
 
 
 def light_sample_index(sampler: LightSampler, n: int, keys: np.ndarray) -> np.ndarray:
-    """Which precomputed light points :meth:`LightSampler.samples` gives, as flat indices.
-
-    The same fixed hash of (key, cell) as ``sampler.samples(n, keys)``, in place on one
-    uint64 array (the modulo by a cell's power-of-two span a mask), so that
-    ``sampler.points.reshape(-1, 3)[index] == sampler.samples(n, keys)`` exactly.
-
-    Returns
-    -------
-    int64 (N, n): indices into ``sampler.points.reshape(-1, 3)`` (all 0 for a point light,
-    whose one point is its position).
-    """
-    keys = np.asarray(keys, dtype=np.int64).reshape(-1)
-    if sampler.is_point:
-        return np.zeros((keys.size, n), np.int64)
-    level, cell = sampler._cut(n)
-    u64 = np.uint64
-    span = np.left_shift(1, sampler.levels - level).astype(u64)
-    salt = (level.astype(u64) << u64(40)) | cell.astype(u64)
-    h = np.multiply(keys.astype(u64)[:, None], u64(0x100000001B3)) ^ salt[None, :]
-    tmp = np.empty_like(h)
-    _mix64_inplace(h, tmp)
-    which = h.copy()
-    _mix64_inplace(which, tmp)
-    ppc = sampler.points_per_cell
-    if ppc & (ppc - 1) == 0:
-        which &= u64(ppc - 1)
-    else:
-        which %= u64(ppc)
-    h &= span - u64(1)  # h % span: spans are powers of two
-    h += cell.astype(u64) * span
-    h *= u64(ppc)
-    h += which
-    return h.view(np.int64)
-
-
-def _mix64_inplace(z: np.ndarray, tmp: np.ndarray) -> None:
-    """SplitMix64's finaliser (:func:`stages.direct_light._mix64`) on uint64 ``z`` in place."""
-    u64 = np.uint64
-    z += u64(0x9E3779B97F4A7C15)
-    np.right_shift(z, u64(30), out=tmp)
-    z ^= tmp
-    z *= u64(0xBF58476D1CE4E5B9)
-    np.right_shift(z, u64(27), out=tmp)
-    z ^= tmp
-    z *= u64(0x94D049BB133111EB)
-    np.right_shift(z, u64(31), out=tmp)
-    z ^= tmp
+    """int64 (N, n): the sampler's light points for ``keys`` as flat indices into
+    :func:`_light_points` (:meth:`LightSampler.sample_index`)."""
+    return sampler.sample_index(n, keys)
 
 
 def _light_points(sampler: LightSampler) -> np.ndarray:

@@ -236,11 +236,33 @@ def test_direct_change_is_the_difference_of_two_direct_renders(room, uniform):
     assert d.object_rays == idx.size * 16 and d.scene_rays < d.object_rays / 10
 
 
+def _reference_sample_points(sampler: LightSampler, n: int, keys: np.ndarray) -> np.ndarray:
+    """The sampler's hash written out plainly (SplitMix64 of (key, level, cell) picks the
+    finest cell under each cell, its SplitMix64 the point in it): (N, n, 3) world metres."""
+    mask = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+    def mix(z):
+        z = (z + np.uint64(0x9E3779B97F4A7C15)) & mask
+        z = ((z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)) & mask
+        z = ((z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)) & mask
+        return z ^ (z >> np.uint64(31))
+
+    level, cell = sampler._cut(n)
+    span = np.left_shift(1, sampler.levels - level)
+    key = (keys.astype(np.uint64)[:, None] * np.uint64(0x100000001B3)) ^ (
+        (level.astype(np.uint64) << np.uint64(40)) | cell.astype(np.uint64)
+    )[None, :]
+    h = mix(key & mask)
+    leaf = cell * span + (h % span.astype(np.uint64)).astype(np.int64)
+    which = (mix(h) % np.uint64(sampler.points_per_cell)).astype(np.int64)
+    return sampler.points[leaf, which]
+
+
 @pytest.mark.parametrize("levels, per_cell", [(8, 8), (5, 3), (0, 1)])
 def test_light_sample_index_names_the_samplers_points(levels, per_cell):
-    """The flat indices the shadow-ray passes gather from are exactly the sampler's points,
-    for power-of-two and other sample counts, points per cell, and the large keys of
-    sub-pixels; a point light's only point is its position."""
+    """The flat indices the shadow-ray passes gather from are the points of the sampler's
+    hash written out plainly, for power-of-two and other sample counts, points per cell, and
+    the large keys of sub-pixels; a point light's only point is its position."""
     rng = np.random.default_rng(4)
     sampler = LightSampler(
         np.array([1.0, 2.0, 2.5]), np.array([0.1, 0.06, 0.02]), levels, per_cell, rng
@@ -249,9 +271,9 @@ def test_light_sample_index_names_the_samplers_points(levels, per_cell):
     for n in sorted({1, 3, 16, 37, sampler.max_samples} & set(range(1, sampler.max_samples + 1))):
         index = light_sample_index(sampler, n, keys)
         assert index.shape == (keys.size, n)
-        np.testing.assert_array_equal(
-            sampler.points.reshape(-1, 3)[index], sampler.samples(n, keys)
-        )
+        expected = _reference_sample_points(sampler, n, keys)
+        np.testing.assert_array_equal(sampler.points.reshape(-1, 3)[index], expected)
+        np.testing.assert_array_equal(sampler.samples(n, keys), expected)
     point = LightSampler(np.array([1.0, 2.0, 2.5]), None, 4, 2, rng)
     assert (light_sample_index(point, 1, keys) == 0).all()
 
