@@ -42,16 +42,6 @@ def _read_json(path: Path, what: str):
         raise StageFailure(f"{what}: cannot read {Path(path).name}: {exc}") from None
 
 
-def _light_position(tree: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    doc = _read_json(Path(tree) / "light_position.json", "light.position")
-    try:
-        position = np.asarray(doc["position"], dtype=np.float64).reshape(3)
-    except (KeyError, ValueError, TypeError) as exc:
-        raise StageFailure(f"light.position: no usable 'position': {exc}") from None
-    extent = doc.get("extent")
-    return position, None if extent is None else np.asarray(extent, np.float64).reshape(3)
-
-
 def _camera(tree: Path, view: str):
     from stages.cameras import CameraModelError, load_cameras
 
@@ -82,22 +72,12 @@ def _photo(tree: Path, view: str, camera) -> np.ndarray:
 
 def _scene(ctx: StageContext):
     """Mesh, its caster, patches, the light (model, position, extent), reflectances, offset."""
-    from stages.patches import PatchError, load_patches
-    from stages.raycast import RayCaster
-    from stages.steps.light_impl import load_light, load_materials
-    from stages.steps.scene_impl import load_geometry
+    from stages.steps.transport_impl import forward_inputs
 
-    mesh = load_geometry(ctx.input("geometry"))
-    try:
-        patches = load_patches(ctx.input("patches"), mmap=False)
-    except PatchError as exc:
-        raise StageFailure(f"patches: {exc}") from None
-    light = load_light(ctx.input("light"))
-    rho = load_materials(ctx.input("materials"), mesh.polygon_names)
-    position, extent = _light_position(ctx.input("light_position"))
+    mesh, caster, patches, light, position, extent, rho = forward_inputs(ctx)
     diagonal = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     offset = RAY_OFFSET_REL * max(diagonal, 1e-3)
-    return mesh, RayCaster(mesh.vertices, mesh.faces), patches, light, position, extent, rho, offset
+    return mesh, caster, patches, light, position, extent, rho, offset
 
 
 def run_pixel_data(ctx: StageContext) -> None:

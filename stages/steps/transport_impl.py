@@ -248,19 +248,21 @@ def load_radiosity(tree: Path, patches):
         raise StageFailure(f"radiosity: {exc}") from None
 
 
-def _light_position(tree: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def read_light_position(tree: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """``light_position.json``: position (3,) and extent (3,) or None, world metres."""
     path = Path(tree) / "light_position.json"
     try:
         doc = json.loads(path.read_text())
         position = np.asarray(doc["position"], dtype=np.float64).reshape(3)
-    except (OSError, json.JSONDecodeError, KeyError, ValueError) as exc:
+    except (OSError, json.JSONDecodeError, KeyError, ValueError, TypeError) as exc:
         raise StageFailure(f"light.position: cannot read {path.name}: {exc}") from None
     extent = doc.get("extent")
     return position, None if extent is None else np.asarray(extent, dtype=np.float64).reshape(3)
 
 
-def _forward_inputs(ctx: StageContext):
-    """Mesh, caster, patches, light model, position, extent and per-polygon reflectance."""
+def forward_inputs(ctx: StageContext):
+    """Mesh, caster, patches, light model, position, extent and per-polygon reflectance
+    (the inputs every stage rendering with the forward model reads)."""
     from stages.patches import PatchError, load_patches
     from stages.raycast import RayCaster
     from stages.steps.light_impl import load_light, load_materials
@@ -273,7 +275,7 @@ def _forward_inputs(ctx: StageContext):
         raise StageFailure(f"patches: {exc}") from None
     light = load_light(ctx.input("light"))
     rho = load_materials(ctx.input("materials"), mesh.polygon_names)
-    position, extent = _light_position(ctx.input("light_position"))
+    position, extent = read_light_position(ctx.input("light_position"))
     return mesh, RayCaster(mesh.vertices, mesh.faces), patches, light, position, extent, rho
 
 
@@ -283,7 +285,7 @@ def run_radiosity(ctx: StageContext) -> None:
     from stages.steps.light_impl import load_form_factors
 
     prm = ctx.params
-    mesh, caster, patches, light, position, extent, rho = _forward_inputs(ctx)
+    mesh, caster, patches, light, position, extent, rho = forward_inputs(ctx)
     F, _ = load_form_factors(ctx.input("form_factors"))
     if F.shape != (len(patches), len(patches)):
         raise StageFailure(
@@ -336,7 +338,7 @@ def run_rerender_check(ctx: StageContext) -> None:
     from stages.render_view import image_errors, render_view
 
     prm = ctx.params
-    mesh, caster, patches, light, position, extent, rho = _forward_inputs(ctx)
+    mesh, caster, patches, light, position, extent, rho = forward_inputs(ctx)
     solution = load_radiosity(ctx.input("radiosity"), patches)
     try:
         cameras = load_cameras(ctx.input("cameras"))
