@@ -39,7 +39,6 @@ from embreex import mesh_construction, rtcore_scene  # noqa: E402
 from stages.cameras import load_cameras  # noqa: E402
 from stages.direct_light import direct_irradiance  # noqa: E402
 from stages.form_factors import form_factors, stratified_triangle_points  # noqa: E402
-from stages.goniometric import Goniometric  # noqa: E402
 from stages.indirect import patch_solution  # noqa: E402
 from stages.insertion import (  # noqa: E402
     InsertedObject,
@@ -55,6 +54,7 @@ from stages.radiosity import solve_radiosity  # noqa: E402
 from stages.raycast import CompositeCaster, RayCaster  # noqa: E402
 from stages.render_view import render_view  # noqa: E402
 from stages.shadow_rays import direct_change, make_light  # noqa: E402
+from tests.test_insertion import true_light  # noqa: E402
 
 SCENE = ROOT.parent / "shared" / "data" / "scenes" / "example-room"
 RAY_OFFSET_M = 1e-4
@@ -67,20 +67,6 @@ PATCH_SIZE_M = 0.8
 RESOLUTIONS = ((512, 341), (1920, 1080))
 RAYS = (1, 4, 16, 64)
 SUPERSAMPLE = (1, 3)
-
-
-def true_light(truth: dict):
-    """The Mitsuba spot of truth.json as a goniometric and its frame."""
-    axis = np.asarray(truth["light_axis"], np.float64)
-    z = -axis / np.linalg.norm(axis)
-    x = np.cross([0.0, 0.0, 1.0], z)
-    x /= np.linalg.norm(x)
-    frame = np.stack([x, np.cross(z, x), z])
-    beam, cut = truth["beam_deg"], truth["cutoff_deg"]
-    gamma = np.unique(np.concatenate([np.linspace(0, 180, 181), [beam, cut]]))
-    prof = np.clip((cut - gamma) / (cut - beam), 0, 1)
-    rgb = prof[:, None, None] * np.asarray(truth["light_rgb_on_axis"])[None, None, :]
-    return Goniometric.from_table(gamma, [0.0], rgb), frame
 
 
 def scaled_camera(cam, width: int, height: int):
