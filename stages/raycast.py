@@ -185,6 +185,13 @@ def _unit_chunk(
     return o, d / length[:, None]
 
 
+_MIN_LENGTH2_F32 = 1e-30
+"""Squared float32 direction lengths at or below this take the float64 path."""
+
+_UNIT_TOLERANCE = 4e-7
+"""Directions whose squared float32 length is this close to 1 are cast as they are."""
+
+
 def _rays32_chunk(
     origins: np.ndarray, directions: np.ndarray, sl: slice
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -207,17 +214,10 @@ def _rays32_chunk(
         o64, unit64 = _unit_chunk(origins, directions, sl)
         return o64.astype(np.float32), unit64.astype(np.float32)
     if lo < 1.0 - _UNIT_TOLERANCE or hi > 1.0 + _UNIT_TOLERANCE:
-        if np.shares_memory(d, directions):
+        if np.may_share_memory(d, directions):
             d = d.copy()
         d /= np.sqrt(length2)[:, None]
     return o, d
-
-
-_MIN_LENGTH2_F32 = 1e-30
-"""Squared float32 direction lengths at or below this take the float64 path."""
-
-_UNIT_TOLERANCE = 4e-7
-"""Directions whose squared float32 length is this close to 1 are cast as they are."""
 
 
 def _at(bound: np.ndarray, sl: slice) -> np.ndarray:
