@@ -10,11 +10,17 @@ The same rays are cast both ways, side by side in one run (the calls alternate, 
 * 1e6 incoherent rays from random points in a closed, finely tessellated box with a sphere.
 
 Each row prints rays/second of bare ``scene.run`` on one thread (Embree's fast mode and its
-robust mode, given float32 arrays), of ``RayCaster`` (robust mode, validation,
-normalisation, ``tnear``/``tfar``, split over a thread pool of ``os.cpu_count()`` threads)
-given the float64 rays the pipeline makes ("f64 in": the conversion to float32 included) and
-given the float32 arrays the bare call takes ("f32 in"), the ratios and the CPU seconds (the
-wrapper's own cost, which machine load does not hide).
+robust mode, given float32 arrays), then ratios to the robust bare call's seconds of:
+
+* "ceiling": the same bare call split into RayCaster's chunks on a pool of
+  ``os.cpu_count()`` threads and nothing else, what the cores give embreex itself (on this
+  2-core VM it varies from run to run, 1.45-1.9, and is lowest for the 76,800-ray batch);
+* ``RayCaster`` (robust mode, validation, normalisation, ``tnear``/``tfar``, split over its
+  thread pool) given the float64 rays the pipeline makes ("f64 in": the conversion to float32
+  included) and given the very float32 arrays the bare call takes ("f32 in", like for like);
+* "f32 vs fast": the f32 RayCaster against the bare call in Embree's fast mode;
+
+and the CPU ms of each (all threads: the wrapper's own cost, which machine load hides less).
 
 The goal ratio is against the bare call in the mode RayCaster uses (robust): the last block
 shows why RayCaster never uses the fast mode, counting the rays aimed exactly at shared edges
@@ -31,6 +37,7 @@ import json
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -43,12 +50,19 @@ from embreex import mesh_construction, rtcore_scene  # noqa: E402
 
 from stages.cameras import load_cameras  # noqa: E402
 from stages.mesh_io import load_polygon_mesh  # noqa: E402
-from stages.raycast import RayCaster  # noqa: E402
+from stages.raycast import (  # noqa: E402
+    CHUNKS_PER_THREAD,
+    MAX_CHUNK_RAYS,
+    MIN_CHUNK_RAYS,
+    RayCaster,
+)
 
 ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
 RAY_OFFSET_M = 1e-4
 SHADOW_RAYS_PER_PIXEL = 16
 """Shadow rays per pixel at the bundle's size (the view render's default)."""
+POOL_THREADS = os.cpu_count() or 1
+BARE_POOL = ThreadPoolExecutor(POOL_THREADS)
 
 
 @dataclasses.dataclass
@@ -79,6 +93,17 @@ class BareScene:
             self.scene.run(o32, d32, dists=dists, query="OCCLUDED")
         else:
             self.scene.run(o32, d32, dists=dists, output=1)
+
+    def cast_on_threads(
+        self, o32: np.ndarray, d32: np.ndarray, tfar32: np.ndarray, query: str
+    ) -> None:
+        """The bare call split into RayCaster's chunks on a pool of ``os.cpu_count()``
+        threads, with nothing else: what two cores give embreex itself (the ceiling)."""
+        n = len(o32)
+        step = min(MAX_CHUNK_RAYS, max(MIN_CHUNK_RAYS, -(-n // (POOL_THREADS * CHUNKS_PER_THREAD))))
+        chunks = [slice(i, i + step) for i in range(0, n, step)]
+        for _ in BARE_POOL.map(lambda sl: self.cast(o32[sl], d32[sl], tfar32[sl], query), chunks):
+            pass
 
 
 def timed(fn) -> tuple[float, float]:
@@ -164,17 +189,18 @@ def compare_one(
         {
             "fast": lambda: fast.cast(o32, d32, tfar32, w.query),
             "robust": lambda: robust.cast(o32, d32, tfar32, w.query),
+            "pool": lambda: robust.cast_on_threads(o32, d32, tfar32, w.query),
             "ours": lambda: ours(w.origins, w.directions, 0.0, w.tfar),
-            "ours32": lambda: ours(o32, d32, 0.0, w.tfar),
+            "ours32": lambda: ours(o32, d32, 0.0, tfar32 if np.ndim(w.tfar) else w.tfar),
         },
         repeats,
     )
-    (wf, _), (wr, cr), (wo, co) = best["fast"], best["robust"], best["ours"]
-    w32, c32 = best["ours32"]
+    wf, (wr, cr), (wp, cp) = best["fast"][0], best["robust"], best["pool"]
+    (wo, co), (w32, c32) = best["ours"], best["ours32"]
     print(
-        f"{w.name:32s} {n:>9d} {n / wf / 1e6:8.2f} {n / wr / 1e6:8.2f} {n / wo / 1e6:8.2f}"
-        f" {wr / wo:9.2f} {wf / wo:8.2f} {n / w32 / 1e6:8.2f} {wr / w32:9.2f}"
-        f"   {1e3 * cr:7.1f} {1e3 * co:7.1f} {1e3 * c32:7.1f}",
+        f"{w.name:32s} {n:>9d} {n / wf / 1e6:7.2f} {n / wr / 1e6:7.2f} {wr / wp:8.2f}"
+        f" {wr / wo:7.2f} {wr / w32:7.2f} {wf / w32:7.2f}"
+        f"   {1e3 * cr:7.1f} {1e3 * cp:7.1f} {1e3 * co:7.1f} {1e3 * c32:7.1f}",
         flush=True,
     )
 
@@ -215,18 +241,22 @@ def main() -> None:
     parser.add_argument("--box-rays", type=float, default=1e6)
     args = parser.parse_args()
     print(
-        f"{os.cpu_count()} cpus; best of {args.repeats}, calls alternating; Mrays/s; "
-        "ratio = bare 1-thread seconds / RayCaster seconds; CPU ms of all threads"
+        f"{os.cpu_count()} cpus; best of {args.repeats}, calls alternating; bare: Mrays/s of one "
+        "embreex call on one thread; the rest: bare robust 1-thread seconds / these seconds"
     )
     print(
-        f"{'rays':32s} {'n':>9s} {'bare':>8s} {'bare':>8s} {'RayCast':>8s}"
-        f" {'vs robust':>9s} {'vs fast':>8s} {'RayCast':>8s} {'vs robust':>9s}"
-        f"   {'CPU ms':>7s} {'CPU ms':>7s} {'CPU ms':>7s}"
+        "(ceiling: the bare call split into RayCaster's chunks on a pool of "
+        f"{POOL_THREADS} threads, nothing else; CPU ms of all threads)"
     )
     print(
-        f"{'':32s} {'':>9s} {'fast':>8s} {'robust':>8s} {'f64 in':>8s}"
-        f" {'(goal)':>9s} {'':>8s} {'f32 in':>8s} {'':>9s}"
-        f"   {'robust':>7s} {'f64 in':>7s} {'f32 in':>7s}"
+        f"{'rays':32s} {'n':>9s} {'bare':>7s} {'bare':>7s} {'ceiling':>8s}"
+        f" {'RayCast':>7s} {'RayCast':>7s} {'f32 vs':>7s}   {'CPU ms':>7s} {'CPU ms':>7s}"
+        f" {'CPU ms':>7s} {'CPU ms':>7s}"
+    )
+    print(
+        f"{'':32s} {'':>9s} {'fast':>7s} {'robust':>7s} {'(2 thr)':>8s}"
+        f" {'f64 in':>7s} {'f32 in':>7s} {'fast':>7s}   {'robust':>7s} {'ceiling':>7s}"
+        f" {'f64 in':>7s} {'f32 in':>7s}"
     )
     if (ROOM / "truth.json").is_file():
         vertices, faces, loads = room_workloads(not args.no_hd)

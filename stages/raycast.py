@@ -20,8 +20,10 @@ back faces                hit like front faces (no culling)
 ========================  ============================================================
 
 ``embreex`` releases the GIL while it traverses, so batches of at least
-:data:`PARALLEL_MIN_RAYS` rays are split into chunks cast on a thread pool of
-``os.cpu_count()`` threads. ``embreex``'s ``scene.run`` has no ``tnear``: a ray with
+:data:`PARALLEL_MIN_RAYS` rays are split into chunks (one per thread, at most
+:data:`MAX_CHUNK_RAYS` rays each) cast on a thread pool of ``os.cpu_count()`` threads; each
+chunk converts, checks and post-processes its own rays, so those passes run in parallel too.
+``embreex``'s ``scene.run`` has no ``tnear``: a ray with
 ``tnear > 0`` is cast from ``origin + tnear * direction`` and its distance shifted back.
 
 Objects inserted into the scene are cast in their own frame (:class:`ObjectInstance`, BVH
@@ -51,8 +53,14 @@ chunks to threads costs more than it gains: measured on 2 cores, bench/raycast.p
 MIN_CHUNK_RAYS = 8192
 """The smallest chunk a parallel batch is split into."""
 
-CHUNKS_PER_THREAD = 2
-"""Chunks per pool thread for a parallel batch (load balance between cores)."""
+MAX_CHUNK_RAYS = 65536
+"""The largest chunk: a chunk's float32 rays and temporaries (about 60 bytes a ray) stay in
+the core's cache and in memory the allocator reuses, instead of fresh pages per call."""
+
+CHUNKS_PER_THREAD = 1
+"""Chunks per pool thread for a batch below ``threads * MAX_CHUNK_RAYS`` rays: one each
+(measured on 2 cores: more, smaller chunks lose more to handing them out than they gain in
+balance); bigger batches come in chunks of :data:`MAX_CHUNK_RAYS`."""
 
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
@@ -117,26 +125,55 @@ def _parallel_chunks(job: Callable[[slice], None], n: int) -> None:
 
     Each job does its own conversion, casting and post-processing (NumPy and embreex both
     release the GIL), so both cores work on every step, not only on the traversal.
+    Chunks hold at most :data:`MAX_CHUNK_RAYS` rays, also on one thread.
     Exceptions raised by a job propagate to the caller.
     """
     threads = os.cpu_count() or 1
-    if n < PARALLEL_MIN_RAYS or threads == 1:
+    if n < PARALLEL_MIN_RAYS or (threads == 1 and n <= MAX_CHUNK_RAYS):
         job(slice(0, n))
         return
-    step = max(MIN_CHUNK_RAYS, -(-n // (threads * CHUNKS_PER_THREAD)))
-    for _ in _thread_pool().map(job, [slice(i, i + step) for i in range(0, n, step)]):
+    step = min(MAX_CHUNK_RAYS, max(MIN_CHUNK_RAYS, -(-n // (threads * CHUNKS_PER_THREAD))))
+    chunks = [slice(i, i + step) for i in range(0, n, step)]
+    if threads == 1:
+        for sl in chunks:
+            job(sl)
+        return
+    for _ in _thread_pool().map(job, chunks):
         pass
 
 
 def _bound(name: str, value: float | np.ndarray, n: int) -> np.ndarray:
-    """A ray bound as float64, shape () or (N,), rejecting NaN and wrong shapes."""
-    arr = np.asarray(value, dtype=np.float64)
+    """A ray bound as a float array of shape () or (N,) (float32 kept, others as float64).
+
+    A scalar is checked here; the values of a per-ray bound by :func:`_bounds_at`, chunk by
+    chunk, so that the scan runs on the pool's threads.
+    """
+    arr = np.asarray(value)
+    if not np.issubdtype(arr.dtype, np.floating) or arr.dtype.itemsize > 8:
+        arr = arr.astype(np.float64)
     if arr.ndim != 0 and arr.shape != (n,):
         raise RayCastError(f"{name} must be a scalar or shape ({n},), got shape {arr.shape}")
-    nan = np.isnan(arr)
-    if nan.any():
-        raise RayCastError(f"{name} has NaN at ray {int(np.flatnonzero(nan.ravel())[0])}")
     return arr
+
+
+def _bounds_at(tnear: np.ndarray, tfar: np.ndarray, sl: slice) -> tuple[np.ndarray, np.ndarray]:
+    """The chunk ``sl`` of both bounds, checked: no NaN, tnear finite and >= 0.
+
+    Raises :class:`RayCastError` naming the first bad ray by its index in the whole batch.
+    """
+    offset = sl.start or 0
+    tn, tf = _at(tnear, sl), _at(tfar, sl)
+    for name, b in (("tnear", tn), ("tfar", tf)):
+        nan = np.isnan(b)
+        if nan.any():
+            at = offset + int(np.flatnonzero(nan.ravel())[0]) if b.ndim else 0
+            raise RayCastError(f"{name} has NaN at ray {at}")
+    bad = ~np.isfinite(tn) | (tn < 0)
+    if bad.any():
+        first = int(np.flatnonzero(bad.ravel())[0])
+        at = offset + first if tn.ndim else 0
+        raise RayCastError(f"tnear must be finite and >= 0, got {tn.ravel()[first]} at ray {at}")
+    return tn, tf
 
 
 def _check_batch(
@@ -155,12 +192,9 @@ def _check_batch(
     if not (np.issubdtype(o.dtype, np.number) and np.issubdtype(d.dtype, np.number)):
         raise RayCastError(f"origins and directions must be numeric, got {o.dtype}, {d.dtype}")
     n = o.shape[0]
-    tn = _bound("tnear", tnear, n)
-    tf = _bound("tfar", tfar, n)
-    bad = ~np.isfinite(tn) | (tn < 0)
-    if bad.any():
-        first = int(np.flatnonzero(bad.ravel())[0])
-        raise RayCastError(f"tnear must be finite and >= 0, got {tn.ravel()[first]} at ray {first}")
+    tn, tf = _bound("tnear", tnear, n), _bound("tfar", tfar, n)
+    if tn.ndim == 0 and tf.ndim == 0:
+        _bounds_at(tn, tf, slice(0, n))
     return o, d, tn, tf
 
 
@@ -205,10 +239,12 @@ def _rays32_chunk(
     """
     o = np.ascontiguousarray(origins[sl], dtype=np.float32)
     d = np.ascontiguousarray(directions[sl], dtype=np.float32)
-    with np.errstate(over="ignore", invalid="ignore"):  # such rays take the float64 path
-        length2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]
     if not o.shape[0]:
         return o, d
+    with np.errstate(over="ignore", invalid="ignore"):  # such rays take the float64 path
+        square = np.square(d)
+        length2 = np.add(square[:, 0], square[:, 1])
+        length2 += square[:, 2]
     lo, hi = length2.min(), length2.max()
     if not (np.isfinite(o.sum()) and lo > _MIN_LENGTH2_F32 and hi < np.inf):
         o64, unit64 = _unit_chunk(origins, directions, sl)
@@ -216,7 +252,7 @@ def _rays32_chunk(
     if lo < 1.0 - _UNIT_TOLERANCE or hi > 1.0 + _UNIT_TOLERANCE:
         if np.may_share_memory(d, directions):
             d = d.copy()
-        d /= np.sqrt(length2)[:, None]
+        d /= np.sqrt(length2, out=length2)[:, None]
     return o, d
 
 
@@ -250,8 +286,14 @@ def validate_rays(
     """
     o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
     n = o.shape[0]
+    tn, tf = _bounds_at(tn, tf, slice(0, n))
     o, unit = _unit_chunk(o, d, slice(0, n))
-    return o, unit, np.broadcast_to(tn, (n,)).copy(), np.broadcast_to(tf, (n,)).copy()
+    return (
+        o,
+        unit,
+        np.broadcast_to(tn, (n,)).astype(np.float64),
+        np.broadcast_to(tf, (n,)).astype(np.float64),
+    )
 
 
 def _validate_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -320,6 +362,7 @@ class RayCaster:
         tnear: float | np.ndarray,
         tfar: float | np.ndarray,
         query: Literal["INTERSECT", "OCCLUDED"],
+        t_out: np.ndarray | None = None,
     ) -> tuple[np.ndarray, ...]:
         """Cast one chunk serially.
 
@@ -327,12 +370,13 @@ class RayCaster:
         non-zero length; ``tnear``, ``tfar`` scalar or (n,) in units of ``d``'s length.
         Returns ``(t float32, prim_id int32, u float32, v float32)`` for ``INTERSECT``
         (t = inf, prim_id = -1, u = v = 0 on a miss) or ``(blocked bool,)`` for
-        ``OCCLUDED``.
+        ``OCCLUDED``. ``t_out``: an optional float32 (n,) array that receives ``t`` (and is
+        returned as it), so the hit distances are written once, where the caller keeps them.
         """
         n = o.shape[0]
         shifted = np.any(tnear > 0)
         # embreex writes the hit distances into `dists`: give it an array of its own.
-        dists = np.empty(n, dtype=np.float32)
+        dists = np.empty(n, dtype=np.float32) if t_out is None else t_out
         dists[:] = tfar
         empty = None
         if shifted:
@@ -395,9 +439,10 @@ class RayCaster:
 
         def job(sl: slice) -> None:
             o_c, d_c = _rays32_chunk(o, d, sl)
-            t, prim, u, v = self._cast_chunk(o_c, d_c, _at(tn, sl), _at(tf, sl), "INTERSECT")
-            hits.t[sl], hits.prim_id[sl], hits.u[sl], hits.v[sl] = t, prim, u, v
-            hits.geom_id[sl] = np.minimum(prim, 0)
+            tn_c, tf_c = _bounds_at(tn, tf, sl)
+            _, prim, u, v = self._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT", t_out=hits.t[sl])
+            hits.prim_id[sl], hits.u[sl], hits.v[sl] = prim, u, v
+            np.minimum(prim, 0, out=hits.geom_id[sl])
 
         _parallel_chunks(job, o.shape[0])
         return hits
@@ -415,7 +460,8 @@ class RayCaster:
 
         def job(sl: slice) -> None:
             o_c, d_c = _rays32_chunk(o, d, sl)
-            blocked[sl] = self._cast_chunk(o_c, d_c, _at(tn, sl), _at(tf, sl), "OCCLUDED")[0]
+            tn_c, tf_c = _bounds_at(tn, tf, sl)
+            blocked[sl] = self._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]
 
         _parallel_chunks(job, o.shape[0])
         return blocked
@@ -522,7 +568,7 @@ class CompositeCaster:
 
         def job(sl: slice) -> None:
             o_c, d_c = _rays32_chunk(o, d, sl)
-            tn_c, tf_c = _at(tn, sl), _at(tf, sl)
+            tn_c, tf_c = _bounds_at(tn, tf, sl)
             t, prim, u, v = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT")
             geom = np.where(prim >= 0, 0, -1)
             for k, obj in enumerate(self.objects):
@@ -555,8 +601,9 @@ class CompositeCaster:
 
         def job(sl: slice) -> None:
             o_c, d_c = _rays32_chunk(o, d, sl)
-            tn_c = np.broadcast_to(_at(tn, sl), (o_c.shape[0],))
-            tf_c = np.broadcast_to(_at(tf, sl), (o_c.shape[0],))
+            tn_c, tf_c = _bounds_at(tn, tf, sl)
+            tn_c = np.broadcast_to(tn_c, (o_c.shape[0],))
+            tf_c = np.broadcast_to(tf_c, (o_c.shape[0],))
             b = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]
             for k, obj in enumerate(self.objects):
                 todo = ~b

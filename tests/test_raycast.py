@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from stages import raycast
 from stages.raycast import (
     PARALLEL_MIN_RAYS,
     CompositeCaster,
@@ -179,7 +180,11 @@ def test_tnear_and_tfar_are_respected():
     assert not caster.intersect(o[:1], d[:1], tnear=1.5, tfar=1.2).hit[0]
 
 
-def test_parallel_batches_equal_serial_casts():
+@pytest.mark.parametrize("cpus", [None, 1])
+def test_parallel_batches_equal_serial_casts(cpus, monkeypatch):
+    """Chunked batches (on the pool, or one chunk after another on one core) equal small ones."""
+    if cpus is not None:
+        monkeypatch.setattr(raycast.os, "cpu_count", lambda: cpus)
     rng = np.random.default_rng(14)
     vertices, faces = closed_box()
     caster = RayCaster(vertices, faces)
@@ -263,6 +268,24 @@ def test_offset_origins_escape_their_surface():
         offset_origins(points, up, 0.0)
     with pytest.raises(RayCastError, match="normals are zero"):
         offset_origins(points, np.zeros((2, 3)), eps)
+
+
+def test_bad_bounds_in_a_chunked_batch_are_named_by_their_batch_index():
+    """Per-ray bounds are checked chunk by chunk on the pool: errors still name the ray."""
+    caster = RayCaster(*closed_box())
+    n = 3 * raycast.MAX_CHUNK_RAYS + 5
+    o = np.zeros((n, 3), np.float32)
+    d = np.tile(np.float32([1.0, 0.0, 0.0]), (n, 1))
+    tfar = np.full(n, 5.0, np.float32)
+    tfar[n - 2] = np.nan
+    with pytest.raises(RayCastError, match=f"tfar has NaN at ray {n - 2}"):
+        caster.occluded(o, d, tfar=tfar)
+    tnear = np.zeros(n)
+    tnear[raycast.MAX_CHUNK_RAYS + 1] = -0.5
+    with pytest.raises(RayCastError, match=f"tnear must be .* at ray {raycast.MAX_CHUNK_RAYS + 1}"):
+        caster.intersect(o, d, tnear=tnear)
+    ok = caster.intersect(o, d, tfar=np.where(np.isnan(tfar), 5.0, tfar))
+    assert ok.hit.all() and ok.t.dtype == np.float32
 
 
 def test_degenerate_inputs_raise_clear_errors():
