@@ -70,7 +70,12 @@ from stages.insertion_indirect import (
     vertex_average,
 )
 from stages.raycast import CompositeCaster, RayCaster
-from stages.shadow_rays import LightModel, adaptive_direct_change, direct_change
+from stages.shadow_rays import (
+    LightModel,
+    adaptive_direct_change,
+    direct_change,
+    light_points,
+)
 
 __all__ = [
     "GATHER_RAYS_PER_CHUNK",
@@ -125,6 +130,14 @@ def _changed_enough(dL: np.ndarray, photo: np.ndarray, threshold: float) -> np.n
     change = np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
     scale = np.maximum(np.maximum(photo[:, 0], photo[:, 1]), photo[:, 2])
     return change > threshold * np.maximum(scale, floor)
+
+
+def _put_rows(dst: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
+    """``dst[rows] = values`` for a C-contiguous float32 (M, 3) ``dst``: the rows cast to
+    float32 and scattered as 12-byte items (twice as fast as NumPy's row assignment)."""
+    item = np.dtype((np.void, 12))
+    src = np.ascontiguousarray(values, dtype=np.float32)
+    dst.view(item).reshape(-1)[rows] = src.view(item).reshape(-1)
 
 
 # ----------------------------------------------------------------------------------------
@@ -266,8 +279,12 @@ def insert_objects(
     hi = np.array([o.world_box[1] for o in objects])
     q = _candidates(pixel_data.hierarchy, objects, lo, hi, cfg)
     cand = np.flatnonzero(q.mask.reshape(-1))
+    seconds["query"] = time.perf_counter() - t0
     x_c = np.take(point, cand, axis=0).astype(np.float64, copy=False)
     n_c = np.take(normal, cand, axis=0).astype(np.float64)
+    # Pixels the scene cannot shadow: their rays are cast at the objects only (exact)
+    free = pixel_data.scene_free_for(scene, eps, light_points(light.sampler))
+    free_c = None if free is None else np.take(free, cand)
     if cfg.adaptive:
         E_before = np.take(np.asarray(pixel_data.E_direct).reshape(-1, 3), cand, axis=0) + np.take(
             np.asarray(pixel_data.E_indirect).reshape(-1, 3), cand, axis=0
@@ -284,9 +301,10 @@ def insert_objects(
             min_rays=min(cfg.adaptive_min_rays, cfg.shadow_rays),
             max_rays=cfg.shadow_rays,
             rel_stderr=cfg.oracle_rel_stderr,
+            scene_free=free_c,
         )
     else:
-        dc = direct_change(x_c, n_c, cand, cfg.shadow_rays, light, instances, scene, eps)
+        dc = direct_change(x_c, n_c, cand, cfg.shadow_rays, light, instances, scene, eps, free_c)
     seconds["direct"] = time.perf_counter() - t0
 
     # Indirect light: the joint radiosity system, then every visible pixel's change
@@ -341,6 +359,7 @@ def insert_objects(
     seconds["indirect"] = time.perf_counter() - t0
 
     # Differential rendering of the real pixels: photo + (L_with - L_without)
+    t0 = time.perf_counter()
     flat_photo = photo.reshape(-1, 3)
     rho_t = np.take(np.asarray(pixel_data.reflectance).reshape(-1, 3), touched, axis=0)
     dL_t = rho_t.astype(np.float64) / math.pi * (dE_dir if radiosity is None else dE_dir + dE_ind)
@@ -357,10 +376,15 @@ def insert_objects(
     keep = np.flatnonzero(big)
     hit = np.take(touched, keep)
     changed[hit] = True
-    dL_hit = np.take(dL_t, keep, axis=0)
-    composite[hit] = np.take(photo_t, keep, axis=0) + dL_hit
-    stderr[hit] = np.take(rho_t, keep, axis=0) / math.pi * np.sqrt(np.take(var_E, keep, axis=0))
-    dL[touched] = dL_t
+    _put_rows(composite, hit, np.take(photo_t, keep, axis=0) + np.take(dL_t, keep, axis=0))
+    _put_rows(
+        stderr,
+        hit,
+        np.take(rho_t, keep, axis=0) / math.pi * np.sqrt(np.take(var_E, keep, axis=0)),
+    )
+    _put_rows(dL, touched, dL_t)
+
+    seconds["composite"] = time.perf_counter() - t0
 
     # Pixels showing an object: k x k sub-pixels, differential rendering per sub-pixel
     t0 = time.perf_counter()
@@ -413,13 +437,14 @@ def insert_objects(
     seconds["antialias"] = time.perf_counter() - t0
     seconds["total"] = time.perf_counter() - t_start
 
-    se = np.take(stderr, np.flatnonzero(changed), axis=0)
+    changed_px = np.flatnonzero(changed)
+    se = np.take(stderr, changed_px, axis=0)
     err = (se[:, 0] + se[:, 1] + se[:, 2]) / 3.0 if se.size else np.zeros(1)
     figures = {
         "seconds": seconds["total"],
         "seconds_by_phase": seconds,
         "pixels_recomputed": int(cand.size),
-        "pixels_changed": int(changed.sum()),
+        "pixels_changed": int(changed_px.size),
         "pixels_object": int(sub.pixel.size),
         "shaft_tests": int(q.shafts_tested),
         "triangle_tests": int(q.triangle_tests),

@@ -25,13 +25,23 @@ read-only: a re-render touches only the pages of the pixels it changes) plus ``p
 ``E_direct``        float32 (H, W, 3) and ``E_direct_stderr``
 ``E_indirect``      float32 (H, W, 3) and ``E_indirect_stderr``
 ``radiance``        float32 (H, W, 3): the model's L = rho/pi (E_direct + E_indirect)
+``scene_free``      bool (H, W): no scene triangle can block a shadow ray of the pixel to
+                    the light's box (:func:`stages.shafts.scene_free_pixels`): the update
+                    casts its rays at the objects only (False everywhere when the Pixel
+                    Data Array was built without the scene, or read from an older one)
 ==================  ==================================================================
+
+``scene_free`` holds for the scene, light box and ray offset it was computed with: the
+header keeps a digest of the scene's triangles, and :meth:`PixelData.scene_free_for` gives it
+only to an update with the same scene and offset and a light inside the box.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,7 +60,7 @@ from stages.shadow_rays import (  # noqa: F401 (re-exported: the update of a Pix
     light_sample_index,
     make_light,
 )
-from stages.shafts import ShaftHierarchy, build_hierarchy
+from stages.shafts import ShaftHierarchy, build_hierarchy, scene_free_pixels
 
 logger = logging.getLogger(__name__)
 
@@ -72,8 +82,25 @@ ARRAYS = {
     "E_indirect": np.float32,
     "E_indirect_stderr": np.float32,
     "radiance": np.float32,
+    "scene_free": np.bool_,
 }
 """The per-pixel arrays and their dtypes."""
+
+OPTIONAL = ("scene_free",)
+"""Arrays an older Pixel Data Array may lack (read as all False: nothing skipped)."""
+
+_DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Scene digests per ray caster (:func:`scene_digest`), computed once."""
+
+
+def scene_digest(scene) -> str:
+    """A digest of a ray caster's triangles (float64 world vertices), kept per caster."""
+    digest = _DIGESTS.get(scene)
+    if digest is None:
+        tri = np.ascontiguousarray(np.asarray(scene.vertices, np.float64)[scene.faces])
+        digest = hashlib.blake2b(tri.tobytes(), digest_size=16).hexdigest()
+        _DIGESTS[scene] = digest
+    return digest
 
 
 class PixelDataError(ValueError):
@@ -101,6 +128,25 @@ class PixelData:
     light_position: np.ndarray
     light_extent: np.ndarray
     indirect_method: str = ""
+    scene_digest: str = ""
+    """:func:`scene_digest` of the scene ``scene_free`` was computed against ("" none)."""
+
+    def scene_free_for(self, scene, ray_offset_m: float, light_points: np.ndarray):
+        """bool (H * W,) ``scene_free`` if it holds for an update with this scene (its
+        digest), ray offset (metres) and light points (P, 3) world metres (inside the
+        hierarchy's light box), else None (the update casts every scene ray)."""
+        free = self.arrays.get("scene_free")
+        h = self.hierarchy
+        pts = np.asarray(light_points, np.float64).reshape(-1, 3)
+        if (
+            free is None
+            or not self.scene_digest
+            or float(ray_offset_m) != self.ray_offset_m
+            or not ((pts >= h.light_min).all() and (pts <= h.light_max).all())
+            or scene_digest(scene) != self.scene_digest
+        ):
+            return None
+        return np.asarray(free).reshape(-1)
 
     def __getattr__(self, name: str) -> np.ndarray:
         arrays = self.__dict__.get("arrays", {})
@@ -130,6 +176,7 @@ def pixel_data_from_render(
     shadow_rays: int,
     ray_offset_m: float,
     block_size: int = 8,
+    scene=None,
 ) -> PixelData:
     """Select a one-sample-per-pixel render's buffers and build the shaft hierarchy over them.
 
@@ -141,6 +188,8 @@ def pixel_data_from_render(
     shadow_rays : int, the shadow rays per pixel the render used
     ray_offset_m : float, metres, the render's secondary-ray offset (pads the shafts)
     block_size : int, leaf block edge of the hierarchy, pixels
+    scene : optional RayCaster over the real geometry (the render's): ``scene_free`` is
+        computed against its triangles (without it, all False)
 
     Returns
     -------
@@ -175,6 +224,7 @@ def pixel_data_from_render(
         "E_indirect": render.E_indirect,
         "E_indirect_stderr": render.E_indirect_stderr,
         "radiance": render.radiance,
+        "scene_free": np.zeros((H, W), bool),
     }
     arrays = {
         k: np.ascontiguousarray(np.asarray(v).reshape(H, W, *np.shape(v)[2:]), ARRAYS[k])
@@ -189,6 +239,13 @@ def pixel_data_from_render(
         block_size=block_size,
         pad_m=2.0 * float(ray_offset_m),
     )
+    digest = ""
+    if scene is not None:
+        triangles = np.asarray(scene.vertices, np.float64)[scene.faces]
+        arrays["scene_free"] = scene_free_pixels(
+            hierarchy, triangles, arrays["normal"], float(ray_offset_m)
+        )
+        digest = scene_digest(scene)
     return PixelData(
         arrays=arrays,
         hierarchy=hierarchy,
@@ -197,6 +254,7 @@ def pixel_data_from_render(
         light_position=np.asarray(light_position, np.float64),
         light_extent=extent,
         indirect_method=str(getattr(render, "indirect_method", "")),
+        scene_digest=digest,
     )
 
 
@@ -219,6 +277,7 @@ def save_pixel_data(data: PixelData, directory: Path) -> None:
         "light_position": data.light_position.tolist(),
         "light_extent": data.light_extent.tolist(),
         "indirect_method": data.indirect_method,
+        "scene_digest": data.scene_digest,
         "hierarchy": {
             "block_size": h.block_size,
             "levels": h.levels,
@@ -258,6 +317,9 @@ def load_pixel_data(directory: Path, mmap: bool = True) -> PixelData:
     H, W = int(meta["height"]), int(meta["width"])
     arrays = {}
     for name in ARRAYS:
+        if name in OPTIONAL and not (directory / f"{name}.npy").exists():
+            arrays[name] = np.zeros((H, W), ARRAYS[name])
+            continue
         arr = _load(directory / f"{name}.npy", mmap)
         if arr.shape[:2] != (H, W):
             raise PixelDataError(
@@ -287,4 +349,5 @@ def load_pixel_data(directory: Path, mmap: bool = True) -> PixelData:
         light_position=np.asarray(meta["light_position"], np.float64),
         light_extent=np.asarray(meta["light_extent"], np.float64),
         indirect_method=str(meta.get("indirect_method", "")),
+        scene_digest=str(meta.get("scene_digest", "")),
     )

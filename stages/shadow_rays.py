@@ -144,11 +144,11 @@ def check_points(points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, n
 
 def light_sample_index(sampler: LightSampler, n: int, keys: np.ndarray) -> np.ndarray:
     """int64 (N, n): the sampler's light points for ``keys`` as flat indices into
-    :func:`_light_points` (:meth:`LightSampler.sample_index`)."""
+    :func:`light_points` (:meth:`LightSampler.sample_index`)."""
     return sampler.sample_index(n, keys)
 
 
-def _light_points(sampler: LightSampler) -> np.ndarray:
+def light_points(sampler: LightSampler) -> np.ndarray:
     """float64 (P, 3) world metres: the table :func:`light_sample_index` indexes."""
     if sampler.is_point:
         return sampler.position[None, :]
@@ -237,6 +237,7 @@ def direct_change(
     objects: list[ObjectInstance],
     scene: RayCaster,
     ray_offset_m: float,
+    scene_free: np.ndarray | None = None,
 ) -> DirectChange:
     """The direct light the objects take from surface points (shadow rays, fused passes).
 
@@ -262,6 +263,9 @@ def direct_change(
     scene : RayCaster over the real geometry
     ray_offset_m : float, metres: rays leave the surface by this, and the scene rays stop
         this short of the light
+    scene_free : optional bool (N,): points the scene cannot shadow (no scene triangle meets
+        their segments to the light's box: :func:`stages.shafts.scene_free_pixels`); their
+        rays an object blocks are taken as free of the scene without casting them
 
     Returns
     -------
@@ -272,11 +276,19 @@ def direct_change(
     N = x.shape[0]
     if keys.shape != (N,):
         raise ShadowRayError(f"keys must have shape ({N},), got {keys.shape}")
+    if scene_free is not None:
+        scene_free = np.asarray(scene_free, dtype=bool)
+        if scene_free.shape != (N,):
+            raise ShadowRayError(f"scene_free must have shape ({N},), got {scene_free.shape}")
+        if scene_free.all():
+            scene_free = _ALL_FREE
+        elif not scene_free.any():
+            scene_free = None
     n = light.samples_for(n_samples)
     w = light.sampler.weights(n)
     eps = float(ray_offset_m)
     o = x + eps * nrm
-    table = _light_points(light.sampler)
+    table = light_points(light.sampler)
     frames = [
         (
             obj.caster,
@@ -285,43 +297,42 @@ def direct_change(
         )
         for obj in objects
     ]
-    G = np.zeros(N)  # sum_k w_k g_k, g_k = cos_k / r_k^2 of the samples that changed
-    G_var = np.zeros(N)  # n/(n-1) sum_k w_k^2 (g_k - G)^2
+    dE = np.zeros((N, 3))
+    stderr = np.zeros((N, 3))
+    changed = np.zeros(N, bool)
 
     def chunk(sl: slice) -> tuple[int, int]:
-        """G and G_var of the points ``sl``; returns the object and scene rays cast."""
+        """dE, stderr and changed of the points ``sl`` (the light's intensity only toward
+        those that changed); returns the object and scene rays cast."""
         index = light_sample_index(light.sampler, n, keys[sl]).reshape(-1)
         blocked, obj_rays = _blocked_by_objects(o[sl], index, frames)
         hit = np.flatnonzero(blocked)
         if hit.size == 0:
             return obj_rays, 0
+        free = scene_free if scene_free is None or scene_free is _ALL_FREE else scene_free[sl]
         g, hit, scene_rays = _unshadowed_weights(
-            o[sl], nrm[sl], index, hit, n, table, scene, eps, light.min_distance_m
+            o[sl], nrm[sl], index, hit, n, table, scene, eps, light.min_distance_m, free
         )
-        if hit.size:
-            G[sl], var = _weighted_sums(g, hit, sl.stop - sl.start, w)
-            if var is not None:
-                G_var[sl] = var
+        if hit.size == 0:
+            return obj_rays, scene_rays
+        # G = sum_k w_k g_k over the samples that changed, and its variance
+        G, G_var = _weighted_sums(g, hit, sl.stop - sl.start, w)
+        idx = np.flatnonzero(G > 0)
+        if idx.size:
+            rows = idx + sl.start
+            I_c = _intensity_toward(light, np.take(x, rows, axis=0))
+            if I_c.shape != (idx.size, 3) or not np.isfinite(I_c).all():
+                raise ShadowRayError("the light's intensity function gave NaN or a wrong shape")
+            changed[rows] = True
+            dE[rows] = -I_c * np.take(G, idx)[:, None]
+            if G_var is not None:
+                stderr[rows] = I_c * np.sqrt(np.take(G_var, idx))[:, None]
         return obj_rays, scene_rays
 
-    pending = _submit_chunks(chunk, N, max(1, RAYS_PER_CHUNK // n), max(1, MIN_RAYS_PER_JOB // n))
-    try:
-        # The light's intensity toward every point, from its centre, while the rays fly
-        intensity = _intensity_toward(light, x)
-    finally:
-        rays = [job.result() for job in pending]
+    jobs = _submit_chunks(chunk, N, max(1, RAYS_PER_CHUNK // n), max(1, MIN_RAYS_PER_JOB // n))
+    rays = [job.result() for job in jobs]
     obj_rays = sum(r[0] for r in rays)
     scene_rays = sum(r[1] for r in rays)
-    changed = G > 0
-    dE = np.zeros((N, 3))
-    stderr = np.zeros((N, 3))
-    idx = np.flatnonzero(changed)
-    if idx.size:
-        I_c = np.take(intensity, idx, axis=0) if intensity.shape == (N, 3) else intensity
-        if I_c.shape != (idx.size, 3) or not np.isfinite(I_c).all():
-            raise ShadowRayError("the light's intensity function gave NaN or a wrong shape")
-        dE[idx] = -I_c * np.take(G, idx)[:, None]
-        stderr[idx] = I_c * np.sqrt(np.take(G_var, idx))[:, None]
     return DirectChange(
         dE=dE,
         stderr=stderr,
@@ -384,7 +395,11 @@ class _Done:
         return self.value
 
 
-def _unshadowed_weights(o, nrm, index, hit, n, table, scene, eps, r_min):
+_ALL_FREE = np.ones(0, bool)
+"""``scene_free`` of :func:`direct_change` when every point is free of the scene."""
+
+
+def _unshadowed_weights(o, nrm, index, hit, n, table, scene, eps, r_min, scene_free=None):
     """cos / max(r, r_min)^2 of the rays ``hit`` (flat, point-major) the scene leaves free.
 
     o, nrm : float64 (m, 3) offset origins and unit normals; index : int64 (m n,) light
@@ -392,7 +407,8 @@ def _unshadowed_weights(o, nrm, index, hit, n, table, scene, eps, r_min):
     :func:`stages.direct_light.direct_irradiance` to round-off). Only rays above the point's
     horizon are cast at the scene, stopping ``eps`` short of the light. With seg = light
     point - origin, the point is origin - eps n, so the cosine's numerator is seg . n + eps
-    and r^2 = |seg|^2 + 2 eps seg . n + eps^2 (no second gather).
+    and r^2 = |seg|^2 + 2 eps seg . n + eps^2 (no second gather). The rays of points
+    ``scene_free`` (bool (m,), or :data:`_ALL_FREE`) are free without a cast.
 
     Returns
     -------
@@ -411,17 +427,34 @@ def _unshadowed_weights(o, nrm, index, hit, n, table, scene, eps, r_min):
     if hit.size == 0:
         return np.zeros(0), hit, 0
     length = np.sqrt(_dot_rows(seg, seg))
-    free = _segments_blocked(
-        scene,
-        origin.astype(np.float32),
-        seg.astype(np.float32),
-        ((length - eps) / length).astype(np.float32),
-    )
-    cast = int(hit.size)
-    np.logical_not(free, out=free)
-    if not free.all():
-        k = np.flatnonzero(free)
-        hit, sn, length = np.take(hit, k), np.take(sn, k), np.take(length, k)
+    if scene_free is _ALL_FREE:
+        todo = None
+    elif scene_free is None:
+        todo = slice(None)
+    else:
+        todo = np.flatnonzero(~np.take(scene_free, hit // n))
+        if todo.size == 0:
+            todo = None
+        elif todo.size == hit.size:
+            todo = slice(None)
+    cast = 0
+    if todo is not None:
+        if isinstance(todo, slice):
+            o_s, seg_s, len_s = origin, seg, length
+        else:
+            o_s, seg_s, len_s = (np.take(a, todo, axis=0) for a in (origin, seg, length))
+        blocked = _segments_blocked(
+            scene,
+            o_s.astype(np.float32),
+            seg_s.astype(np.float32),
+            ((len_s - eps) / len_s).astype(np.float32),
+        )
+        cast = int(blocked.size)
+        if blocked.any():
+            free = np.ones(hit.size, bool)
+            free[todo] = ~blocked
+            k = np.flatnonzero(free)
+            hit, sn, length = np.take(hit, k), np.take(sn, k), np.take(length, k)
     r2 = length * length + 2.0 * eps * sn + eps * eps
     g = (sn + eps) / np.sqrt(r2) / np.maximum(r2, r_min * r_min)
     return g, hit, cast
@@ -440,6 +473,7 @@ def adaptive_direct_change(
     min_rays: int,
     max_rays: int,
     rel_stderr: float,
+    scene_free: np.ndarray | None = None,
 ) -> DirectChange:
     """:func:`direct_change` with the paper's oracle choosing the rays per point.
 
@@ -453,6 +487,7 @@ def adaptive_direct_change(
         indirect), photo radiance units: the scale of the error allowed
     min_rays, max_rays : int, 1 <= min_rays <= max_rays
     rel_stderr : float > 0
+    scene_free : optional bool (N,), as for :func:`direct_change`
 
     Returns
     -------
@@ -474,7 +509,17 @@ def adaptive_direct_change(
     todo = np.arange(N)
     n = int(min_rays)
     while todo.size:
-        d = direct_change(x[todo], nrm[todo], keys[todo], n, light, objects, scene, ray_offset_m)
+        d = direct_change(
+            x[todo],
+            nrm[todo],
+            keys[todo],
+            n,
+            light,
+            objects,
+            scene,
+            ray_offset_m,
+            None if scene_free is None else np.asarray(scene_free, bool)[todo],
+        )
         out.dE[todo], out.stderr[todo] = d.dE, d.stderr
         out.n_samples[todo], out.changed[todo] = d.n_samples, d.changed
         rays[0] += d.object_rays
@@ -560,7 +605,7 @@ def direct_visibility(
     n_up = np.take(nrm, up, axis=0)
     o = np.take(x, up, axis=0) + eps * n_up
     k_up = np.take(keys, up)
-    table = _light_points(light.sampler)
+    table = light_points(light.sampler)
     V = np.zeros((up.size, n))
     rays = np.zeros(up.size, np.int64)
 

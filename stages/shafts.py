@@ -260,8 +260,8 @@ class ShaftHierarchy:
     valid : bool (H, W), pixels that see geometry
     pad_m : float, padding of every pixel's point into a box, metres
 
-    The node shafts of the levels above the leaves and the count of valid pixels are made on
-    the first query and kept (:meth:`level_shafts`): a query then only indexes them.
+    The node shafts of every level and the count of valid pixels are made on the first query
+    and kept (:meth:`level_shafts`): a query then only indexes them.
     """
 
     shape: tuple[int, int]
@@ -278,8 +278,8 @@ class ShaftHierarchy:
     def level_shafts(self, k: int) -> Shafts:
         """The shafts to the light of every node of level k (flat, row-major; an empty node
         gets the shaft of the point 0, which a query never reads: it skips empty nodes).
-        Kept for the levels above the leaves: at most a third of the nodes, ~430 bytes each
-        (~2 bytes per pixel with 8 x 8 leaves)."""
+        Kept for every level, ~430 bytes a node (~9 bytes per pixel with 8 x 8 leaves, 7 of
+        them the leaves': a query then only indexes them)."""
         shafts = self._cache.get(("shafts", k))
         if shafts is None:
             lo = self.level_min[k].reshape(-1, 3)
@@ -287,8 +287,7 @@ class ShaftHierarchy:
             live = lo[:, 0] <= hi[:, 0]
             lo, hi = np.where(live[:, None], lo, 0.0), np.where(live[:, None], hi, 0.0)
             shafts = make_shafts(lo, hi, self.light_min, self.light_max)
-            if k > 0:
-                self._cache[("shafts", k)] = shafts
+            self._cache[("shafts", k)] = shafts
         return shafts
 
     @property
@@ -552,12 +551,7 @@ def query_hierarchy(
             lo[:, 0] <= np.take(hierarchy.level_max[k].reshape(-1, 3)[:, 0], node)
         )
         rows, cols, node = np.take(rows, live), np.take(cols, live), np.take(node, live)
-        if k > 0:
-            shafts = hierarchy.level_shafts(k).take(node)
-        else:
-            lo = np.take(lo, live, axis=0)
-            hi = np.take(hierarchy.level_max[k].reshape(-1, 3), node, axis=0)
-            shafts = make_shafts(lo, hi, hierarchy.light_min, hierarchy.light_max)
+        shafts = hierarchy.level_shafts(k).take(node)
         passed = ~boxes_outside(shafts, lo_obj, hi_obj)  # (nodes, objects)
         tested.append(int(rows.size))
         hit = passed.any(axis=1)
@@ -716,3 +710,134 @@ def _sphere_meets_shaft(points, centre, radius, hierarchy: ShaftHierarchy) -> np
     np.clip(t, 0.0, 1.0, out=t)
     gap2 = sum((t * d[a] - c[a]) ** 2 for a in range(3))
     return gap2 <= (radius + h + 2.0 * hierarchy.pad_m) ** 2
+
+
+# ----------------------------------------------------------------------------------------
+# Pixels the scene cannot shadow
+
+PAIRS_PER_BATCH = 50_000
+"""(node or pixel, triangle) pairs tested per NumPy batch by :func:`scene_free_pixels`."""
+
+
+def scene_free_pixels(
+    hierarchy: ShaftHierarchy,
+    triangles: np.ndarray,
+    normals: np.ndarray,
+    ray_offset_m: float,
+) -> np.ndarray:
+    """bool (H, W): pixels none of whose shadow rays to the light's box a triangle can meet.
+
+    A pixel's shadow rays run from ``o = x + ray_offset_m n`` (x its point, n its unit
+    normal) to points of the light's box, so a triangle can block one only if it meets the
+    hull of the pixel's padded point and the light's padded box. The triangles are walked
+    down the hierarchy with the node shafts (a triangle outside a node's shaft is outside its
+    pixels' shafts); at the pixels, a triangle is dropped if it lies outside the pixel's own
+    shaft, or if its plane has ``o`` and the whole light box strictly on one side (by a
+    quarter of the offset: embree's float32 round-off is far smaller), which is how a pixel's
+    own polygon (and any surface behind it) leaves it. Conservative: a pixel is free only if
+    every triangle is dropped, so the update may skip its scene rays exactly (the insertion,
+    :func:`stages.shadow_rays.direct_change`).
+
+    Parameters
+    ----------
+    hierarchy : ShaftHierarchy over the pixels' points (its light box and padding)
+    triangles : float (T, 3, 3), world metres: the scene's triangles
+    normals : float (H, W, 3): the pixels' normals (made unit here, as the update does)
+    ray_offset_m : float >= 0, metres, at most the hierarchy's padding: the rays' offset
+
+    Returns
+    -------
+    bool (H, W), False where the pixel sees nothing.
+    """
+    tri = np.asarray(triangles, dtype=np.float64)
+    if tri.ndim != 3 or tri.shape[1:] != (3, 3) or not np.isfinite(tri).all():
+        raise ShaftError(f"triangles must be finite (T, 3, 3), got {tri.shape}")
+    eps = float(ray_offset_m)
+    if not (0 <= eps <= hierarchy.pad_m):
+        raise ShaftError(f"ray offset {eps} m must lie in [0, the padding {hierarchy.pad_m} m]")
+    H, W = hierarchy.shape
+    margin = max(0.25 * eps, 1e-6)
+    plane_n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.sqrt((plane_n * plane_n).sum(axis=1))
+    plane_n = np.divide(
+        plane_n, length[:, None], out=np.zeros_like(plane_n), where=length[:, None] > 0
+    )
+    plane_d = (plane_n * tri[:, 0]).sum(axis=1)
+    corners = np.array(
+        [
+            [(hierarchy.light_min, hierarchy.light_max)[s][a] for a, s in enumerate(c)]
+            for c in np.ndindex(2, 2, 2)
+        ]
+    )
+    s_light = corners @ plane_n.T - plane_d  # (8, T)
+    light_side = np.where(s_light.min(axis=0) > margin, 1.0, 0.0) - np.where(
+        s_light.max(axis=0) < -margin, 1.0, 0.0
+    )
+    light_side[length <= 0] = 0.0  # a degenerate triangle has no plane to separate with
+
+    # Down the hierarchy: (node, triangle) pairs whose triangle meets the node's shaft
+    node = np.zeros(tri.shape[0], np.int64)
+    t_idx = np.arange(tri.shape[0])
+    for k in range(hierarchy.levels - 1, -1, -1):
+        lo = hierarchy.level_min[k].reshape(-1, 3)
+        hi = hierarchy.level_max[k].reshape(-1, 3)
+        live = np.flatnonzero(lo[node, 0] <= hi[node, 0])
+        node, t_idx = node[live], t_idx[live]
+        keep = np.zeros(node.size, bool)
+        for s in range(0, node.size, PAIRS_PER_BATCH):
+            sl = slice(s, s + PAIRS_PER_BATCH)
+            shafts = hierarchy.level_shafts(k).take(node[sl])
+            keep[sl] = ~_pairs_outside(shafts, tri[t_idx[sl]])
+        node, t_idx = node[keep], t_idx[keep]
+        if k > 0:
+            w_k = hierarchy.level_min[k].shape[1]
+            r, c = np.divmod(node, w_k)
+            child_shape = hierarchy.level_min[k - 1].shape[:2]
+            r = (2 * r[:, None] + np.array([0, 0, 1, 1])).ravel()
+            c = (2 * c[:, None] + np.array([0, 1, 0, 1])).ravel()
+            t_idx = np.repeat(t_idx, 4)
+            ok = (r < child_shape[0]) & (c < child_shape[1])
+            node, t_idx = r[ok] * child_shape[1] + c[ok], t_idx[ok]
+
+    # The pixels of the leaves left: (pixel, triangle) pairs
+    b = hierarchy.block_size
+    w0 = hierarchy.level_min[0].shape[1]
+    r, c = np.divmod(node, w0)
+    dv, du = np.divmod(np.arange(b * b), b)
+    pv = (r[:, None] * b + dv[None]).ravel()
+    pu = (c[:, None] * b + du[None]).ravel()
+    t_idx = np.repeat(t_idx, b * b)
+    ok = (pv < H) & (pu < W)
+    pix, t_idx = pv[ok] * W + pu[ok], t_idx[ok]
+    valid = np.asarray(hierarchy.valid).reshape(-1)
+    ok = valid[pix]
+    pix, t_idx = pix[ok], t_idx[ok]
+    blocked = np.zeros(H * W, bool)
+    x_all = np.asarray(hierarchy.points).reshape(-1, 3)
+    n_all = np.asarray(normals).reshape(-1, 3)
+    for s in range(0, pix.size, PAIRS_PER_BATCH):
+        p, t = pix[s : s + PAIRS_PER_BATCH], t_idx[s : s + PAIRS_PER_BATCH]
+        x = x_all[p].astype(np.float64)
+        n = n_all[p].astype(np.float64)
+        n /= np.sqrt((n * n).sum(axis=1))[:, None]
+        o = x + eps * n
+        s_o = (plane_n[t] * o).sum(axis=1) - plane_d[t]
+        side = light_side[t]
+        apart = (side != 0) & (side * s_o > margin)
+        p, t, x = p[~apart], t[~apart], x[~apart]
+        if p.size == 0:
+            continue
+        pad = hierarchy.pad_m
+        shafts = make_shafts(x - pad, x + pad, hierarchy.light_min, hierarchy.light_max)
+        blocked[p[~_pairs_outside(shafts, tri[t])]] = True
+    return (valid & ~blocked).reshape(H, W)
+
+
+def _pairs_outside(shafts: Shafts, tri: np.ndarray) -> np.ndarray:
+    """bool (P,): triangle p (P, 3, 3) lies wholly beyond one plane of shaft p (its union
+    box's faces or its own planes): the pairwise :func:`triangles_outside`."""
+    normal, offset = _all_planes(shafts)
+    beyond = np.einsum("pkc,pc->pk", normal, tri[:, 0]) > offset
+    beyond &= np.einsum("pkc,pc->pk", normal, tri[:, 1]) > offset
+    beyond &= np.einsum("pkc,pc->pk", normal, tri[:, 2]) > offset
+    return beyond.any(axis=1)

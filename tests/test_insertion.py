@@ -43,6 +43,7 @@ from stages.shadow_rays import (
     LightModel,
     direct_change,
     direct_visibility,
+    light_points,
     light_sample_index,
     make_light,
 )
@@ -130,7 +131,7 @@ def room(example_room):
         ray_offset_m=RAY_OFFSET_M,
     )
     pixel_data = pixel_data_from_render(
-        render, position, extent, shadow_rays=4, ray_offset_m=RAY_OFFSET_M
+        render, position, extent, shadow_rays=4, ray_offset_m=RAY_OFFSET_M, scene=scene
     )
     spec = manifest["render"]["objects"][0]
     sphere = trimesh.load(bundle / spec["mesh"], force="mesh")
@@ -234,6 +235,45 @@ def test_direct_change_is_the_difference_of_two_direct_renders(room, uniform):
     np.testing.assert_allclose(d.dE, E_with - E_without, rtol=0, atol=tol)
     assert (d.dE[~d.changed] == 0).all() and (d.stderr[~d.changed] == 0).all()
     assert d.object_rays == idx.size * 16 and d.scene_rays < d.object_rays / 10
+
+
+def test_scene_free_pixels_change_nothing_on_random_placements(room):
+    """Skipping the scene rays of the Pixel Data Array's scene_free pixels gives exactly the
+    direct change of casting them all, on random placements of spheres (small and large,
+    shadows on the floor, the box and the walls), at 1 and 4 rays; and it skips most of them.
+    """
+    pd, scene, light = room["pixel_data"], room["scene"], room["light"]
+    free = pd.scene_free_for(scene, RAY_OFFSET_M, light_points(light.sampler))
+    assert free is not None and free.mean() > 0.8
+    idx = np.flatnonzero(np.asarray(pd.valid).ravel())
+    x = np.asarray(pd.point).reshape(-1, 3)[idx]
+    n = np.asarray(pd.normal, np.float64).reshape(-1, 3)[idx]
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+    rng = np.random.default_rng(11)
+    skipped = cast = 0
+    for _ in range(6):
+        t = rng.uniform(0.2, 0.8)
+        centre = light.sampler.position + t * (
+            rng.uniform([0.3, 0.3, 0.0], [3.3, 3.9, 0.6]) - light.sampler.position
+        )
+        m = np.diag([*[rng.uniform(0.05, 0.5)] * 3, 1.0])
+        m[:3, 3] = centre
+        obj = InsertedObject(sphere.vertices, sphere.faces, np.full(3, 0.5), m, "ball")
+        inst = build_instances([obj])
+        for rays in (1, 4):
+            full = direct_change(x, n, idx, rays, light, inst, scene, RAY_OFFSET_M)
+            fast = direct_change(x, n, idx, rays, light, inst, scene, RAY_OFFSET_M, free[idx])
+            for name in ("dE", "stderr", "changed", "n_samples"):
+                np.testing.assert_array_equal(getattr(fast, name), getattr(full, name))
+            assert fast.object_rays == full.object_rays
+            skipped += full.scene_rays - fast.scene_rays
+            cast += full.scene_rays
+    assert skipped > 0.8 * cast > 0
+    # Another scene, offset or light box: nothing is skipped
+    other = RayCaster(scene.vertices + [0.0, 0.0, 1e-3], scene.faces)
+    assert pd.scene_free_for(other, RAY_OFFSET_M, light_points(light.sampler)) is None
+    assert pd.scene_free_for(scene, 2 * RAY_OFFSET_M, light_points(light.sampler)) is None
+    assert pd.scene_free_for(scene, RAY_OFFSET_M, light.sampler.position + [0.0, 0.0, 0.1]) is None
 
 
 def _reference_sample_points(sampler: LightSampler, n: int, keys: np.ndarray) -> np.ndarray:
@@ -351,6 +391,7 @@ def test_pixel_data_round_trip_is_memory_mapped(room, tmp_path):
         np.testing.assert_array_equal(np.asarray(getattr(back, name)), arr)
     assert back.hierarchy.levels == pd.hierarchy.levels
     assert back.bytes_per_pixel == pytest.approx(pd.bytes_per_pixel)
+    assert back.scene_digest == pd.scene_digest != ""
     for lo_a, lo_b in zip(pd.hierarchy.level_min, back.hierarchy.level_min, strict=True):
         np.testing.assert_array_equal(lo_a, lo_b)
 

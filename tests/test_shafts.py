@@ -20,6 +20,7 @@ from stages.shafts import (
     build_hierarchy,
     make_shafts,
     query_hierarchy,
+    scene_free_pixels,
     triangles_outside,
 )
 
@@ -212,3 +213,32 @@ def test_kept_level_shafts_are_the_node_shafts(room_view):
         )
         for name in ("box_min", "box_max", "normal", "offset"):
             np.testing.assert_array_equal(getattr(kept, name), getattr(fresh, name))
+
+
+@pytest.mark.parametrize("extent", [(0.02, 0.02, 0.02), (0.6, 0.5, 0.1)])
+def test_scene_free_pixels_have_no_blocked_shadow_ray(room_view, extent):
+    """No shadow ray of a pixel scene_free_pixels calls free meets the scene (segments from
+    the offset origin to the light box's corners and to random points in it, stopping the
+    offset short as the update's do); and the test is not trivial: most pixels are free, the
+    box's shadow is not."""
+    cam, scene, points, normals, hit = room_view
+    H, W = cam.height, cam.width
+    light, extent = np.array([1.2, 2.4, 2.45]), np.asarray(extent)
+    h = build_hierarchy(
+        points.reshape(H, W, 3), hit.reshape(H, W), light, extent, pad_m=2 * RAY_OFFSET_M
+    )
+    free = scene_free_pixels(
+        h, scene.vertices[scene.faces], normals.reshape(H, W, 3), RAY_OFFSET_M
+    ).ravel()
+    assert not free[~hit].any()
+    rng = np.random.default_rng(5)
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+    samples = light + np.concatenate([signs / 2, rng.random((24, 3)) - 0.5]) * extent
+    blocked_any = np.zeros(hit.size, bool)
+    origins = points + RAY_OFFSET_M * normals
+    for s in samples:
+        d = s - origins[hit]
+        dist = np.linalg.norm(d, axis=1)
+        blocked_any[hit] |= scene.occluded(origins[hit], d, 0.0, dist - RAY_OFFSET_M)
+    assert not (blocked_any & free).any()
+    assert free.sum() > 0.8 * hit.sum() and blocked_any.sum() > 1000

@@ -28,7 +28,7 @@ class PixelDataParams(StageParams):
 
 @stage(
     name="pixel_data",
-    version="2",  # first implementation
+    version="3",  # scene_free: the pixels the scene cannot shadow
     inputs={
         "view": "render.view",
         "cameras": "cameras",

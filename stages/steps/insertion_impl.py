@@ -114,6 +114,7 @@ def run_pixel_data(ctx: StageContext) -> None:
         shadow_rays=prm.shadow_rays,
         ray_offset_m=offset,
         block_size=prm.block_size,
+        scene=caster,
     )
     save_pixel_data(data, ctx.output("pixel_data"))
     ctx.figures.update(
