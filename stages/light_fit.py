@@ -417,9 +417,10 @@ def _rho(z: np.ndarray, loss: Loss) -> tuple[np.ndarray, np.ndarray]:
     return z**2 / 2, np.ones_like(z)
 
 
-def _gauss_newton(cons, x, used, s, loss, prior) -> np.ndarray:
+def _gauss_newton(cons, x, used, s, loss, prior) -> tuple[np.ndarray, bool]:
     """Minimise Σ_used s² rho(|r_i| / s) / v (+ the prior's ½ (x - μ)ᵀ Λ (x - μ)) by
-    IRLS Gauss-Newton with backtracking; ``prior`` = (Λ, μ, data variance factor v) or None."""
+    IRLS Gauss-Newton with backtracking; ``prior`` = (Λ, μ, data variance factor v) or None.
+    Returns the point and whether its last step fell below the tolerance."""
     info, mean, v = prior if prior is not None else (np.zeros((3, 3)), np.zeros(3), 1.0)
 
     def objective(x: np.ndarray) -> float:
@@ -441,9 +442,8 @@ def _gauss_newton(cons, x, used, s, loss, prior) -> np.ndarray:
             step = step / 2
         x, f0 = x + step, f1
         if float(np.linalg.norm(step)) <= STEP_TOL * (1.0 + float(np.linalg.norm(x))):
-            return x
-    logger.warning("Gauss-Newton did not converge in %d iterations", MAX_GN_ITERATIONS)
-    return x
+            return x, True
+    return x, False
 
 
 def _agree(cons: _Constraints, x: np.ndarray, s: float, used: np.ndarray | None) -> np.ndarray:
@@ -606,8 +606,9 @@ def fit_light_position(
     if robust:
         agree = _agree(cons, x, scale_at(x), None)
         used = agree if _determines(cons, agree, min_condition) else used
+    converged = True
     for _ in range(MAX_ROUNDS):
-        x = _gauss_newton(cons, x, used, scale_at(x), loss, prior_term)
+        x, converged = _gauss_newton(cons, x, used, scale_at(x), loss, prior_term)
         s = scale_at(x)
         inlier = _agree(cons, x, s, used)
         if not robust or np.array_equal(inlier, used):
@@ -615,11 +616,16 @@ def fit_light_position(
         if prior_term is None and not _determines(cons, inlier, min_condition):
             warnings.append("rejecting the outliers would leave the light undetermined: all used")
             used = np.ones(n, dtype=bool)
-            x = _gauss_newton(cons, x, used, s, loss, prior_term)
+            x, converged = _gauss_newton(cons, x, used, s, loss, prior_term)
             break
         used = inlier
     else:
-        logger.warning("the inlier set did not settle in %d rounds", MAX_ROUNDS)
+        warnings.append(f"the inlier set did not settle in {MAX_ROUNDS} rounds")
+    if not converged:
+        warnings.append(
+            f"Gauss-Newton did not converge in {MAX_GN_ITERATIONS} iterations: the position "
+            "is the last iterate"
+        )
     if not np.all(inlier):
         bad = ", ".join(cons.label(i) for i in np.flatnonzero(~inlier))
         logger.info("outliers beyond the 99.7 %% quantile: %s", bad)
@@ -656,8 +662,8 @@ def fit_light_position(
     for i in np.flatnonzero(used & (side <= 0)):
         where = "before its vertex" if cons.is_line[i] else "on its shadow's side of the edge"
         warnings.append(f"{cons.label(i)}: the fitted light lies {where} (not physical)")
-    for w in warnings:
-        logger.warning("%s", w)
+    for w in warnings:  # the result carries them; a caller choosing among fits reports its own
+        logger.info("%s", w)
 
     return LightFit(
         position=x,

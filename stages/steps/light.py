@@ -19,7 +19,7 @@ class LightPositionParams(StageParams):
 
 @stage(
     name="light_position",
-    version="4",  # image-space ML annotation fit as the prior; calibrated pixel noise
+    version="5",  # non-convergence of the fit is in its warnings (v4: image-space ML fit prior)
     inputs={
         "annotations": "light.annotations",
         "cameras": "cameras",

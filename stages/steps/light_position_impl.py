@@ -24,6 +24,7 @@ the refinement, and the answer where the photographs' shadows say nothing.
 from __future__ import annotations
 
 import json
+import logging
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,6 +35,8 @@ from stages.steps.scene_impl import load_geometry
 MAX_SKIPS = 3
 POINT_TOLERANCE_M = 1e-4
 MIN_COS = 0.1
+
+logger = logging.getLogger(__name__)
 
 
 class _Scene:
@@ -297,6 +300,8 @@ def run_light_position(ctx: StageContext) -> None:
     except LightFitError as exc:
         raise StageFailure(f"light: {exc}") from None
     fit = found.fit
+    for warning in fit.warnings:  # the chosen fit's (the combinations tried log at info)
+        logger.warning("light position fit: %s", warning)
     position, covariance = found.position, found.covariance
     result = {
         "position": [float(x) for x in position],
