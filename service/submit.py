@@ -13,12 +13,12 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from pipeline import params as params_mod
 from pipeline.bundle import BundleError
 from pipeline.executor import plugin_stages
+from service import idempotency
 from service import jobs as ops
 from service.db import Job
 from service.deps import ServiceState
@@ -68,21 +68,7 @@ def fingerprint(archive_sha256: str, spec: JobCreate) -> str:
 
 def find_replay(state: ServiceState, tenant: str, key: str | None, request_sha: str) -> Job | None:
     """The job an earlier request with this key created (409 if it was another request)."""
-    if key is None:
-        return None
-    with state.db.reader() as session:
-        job = session.execute(
-            select(Job).where(Job.tenant_id == tenant, Job.idempotency_key == key)
-        ).scalar_one_or_none()
-    if job is None:
-        return None
-    if job.request_sha256 != request_sha:
-        raise ApiError(
-            409,
-            "Idempotency-Key already used for a different request",
-            [("Idempotency-Key", f"used by job {job.id}")],
-        )
-    return job
+    return idempotency.replayed(state, Job, {"tenant_id": tenant}, key, request_sha, "job")
 
 
 def create_job(

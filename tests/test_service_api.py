@@ -237,3 +237,23 @@ def test_options_describe_every_stage_parameter(backend_server):
     assert params[("toy_a", "factor")]["help"] == "multiplies the view count"
     assert [s["name"] for s in options["stages"]][0] == "toy_a"
     assert options["limits"]["max_image_pixels"] > 0
+
+
+def test_render_idempotency_key_replays_the_same_request_and_rejects_another(finished):
+    client, job = finished
+    url = f"/v1/jobs/{job['id']}/renders"
+    cube = {"name": "cube", "mesh": "objects/cube.obj", "albedo": [0.5, 0.5, 0.5]}
+    placement = {"view": "view0", "objects": [cube]}
+    key = {"Idempotency-Key": f"render-{job['id'][:8]}"}
+    first = client.post(url, json=placement, headers=key)
+    assert first.status_code == 202, first.text
+    again = client.post(url, json=placement, headers=key)
+    assert again.status_code == 202 and again.json()["id"] == first.json()["id"]
+    assert again.headers.get("Idempotent-Replayed") == "true"
+    assert "Idempotent-Replayed" not in first.headers
+    placement["objects"][0]["albedo"] = [0.9, 0.1, 0.1]
+    other = client.post(url, json=placement, headers=key)
+    assert other.status_code == 409
+    assert "render request" in other.json()["detail"]
+    assert first.json()["id"] in json.dumps(other.json())
+    wait_render(client, job["id"], first.json()["id"])

@@ -24,6 +24,7 @@ from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
 from pipeline.manifest import Render as Placement
+from service import idempotency
 from service import jobs as ops
 from service.db import Render
 from service.deps import IdempotencyKey, JobId, RenderId, ServiceState, StateDep, TenantDep
@@ -162,17 +163,9 @@ def _create(
 
 
 def _replay(state: ServiceState, job_id: str, key: str | None, request_sha: str) -> str | None:
-    if key is None:
-        return None
-    with state.db.reader() as session:
-        row = session.execute(
-            select(Render).where(Render.job_id == job_id, Render.idempotency_key == key)
-        ).scalar_one_or_none()
-    if row is None:
-        return None
-    if row.request_sha256 != request_sha:
-        raise ApiError(409, "Idempotency-Key already used for a different render request")
-    return row.id
+    """The render an earlier request with this key created (409 if it was another request)."""
+    row = idempotency.replayed(state, Render, {"job_id": job_id}, key, request_sha, "render")
+    return None if row is None else row.id
 
 
 def _get(state: ServiceState, tenant: str, job_id: str, render_id: str) -> Render:
