@@ -51,9 +51,13 @@ class ViewCamera:
     def pixel_rays(self, pixels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World rays through pixels: origins (N,3) metres and unit directions (N,3)."""
         xy = self.cam_from_img(pixels)
-        dirs_cam = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        dirs_cam = np.empty((len(xy), 3))
+        dirs_cam[:, :2] = xy
+        dirs_cam[:, 2] = 1.0
+        x, y = dirs_cam[:, 0], dirs_cam[:, 1]
+        inv_length = 1.0 / np.sqrt(x * x + y * y + 1.0)  # a rotation keeps the length
         dirs_world = dirs_cam @ self.R_cam_from_world  # R^T applied to row vectors
-        dirs_world /= np.linalg.norm(dirs_world, axis=1, keepdims=True)
+        dirs_world *= inv_length[:, None]
         origins = np.broadcast_to(self.center_in_world, dirs_world.shape).copy()
         return origins, dirs_world
 
