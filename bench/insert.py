@@ -195,7 +195,13 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
             )
         )
         pd = pixel_data_from_render(
-            render, position, extent, shadow_rays=2, ray_offset_m=RAY_OFFSET_M, scene=scene
+            render,
+            position,
+            extent,
+            shadow_rays=2,
+            ray_offset_m=RAY_OFFSET_M,
+            scene=scene,
+            intensity_fn=intensity,
         )
         # A photo at this resolution: the model's own render (the bench measures the update)
         photo = np.asarray(render.radiance, np.float64)

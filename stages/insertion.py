@@ -285,6 +285,8 @@ def insert_objects(
     # Pixels the scene cannot shadow: their rays are cast at the objects only (exact)
     free = pixel_data.scene_free_for(scene, eps, light_points(light.sampler))
     free_c = None if free is None else np.take(free, cand)
+    # The light's intensity toward the pixels, if the Pixel Data Array keeps this light's
+    I_c = pixel_data.light_intensity_for(light, cand)
     if cfg.adaptive:
         E_before = np.take(np.asarray(pixel_data.E_direct).reshape(-1, 3), cand, axis=0) + np.take(
             np.asarray(pixel_data.E_indirect).reshape(-1, 3), cand, axis=0
@@ -302,9 +304,12 @@ def insert_objects(
             max_rays=cfg.shadow_rays,
             rel_stderr=cfg.oracle_rel_stderr,
             scene_free=free_c,
+            intensity=I_c,
         )
     else:
-        dc = direct_change(x_c, n_c, cand, cfg.shadow_rays, light, instances, scene, eps, free_c)
+        dc = direct_change(
+            x_c, n_c, cand, cfg.shadow_rays, light, instances, scene, eps, free_c, I_c
+        )
     seconds["direct"] = time.perf_counter() - t0
 
     # Indirect light: the joint radiosity system, then every visible pixel's change

@@ -29,11 +29,18 @@ read-only: a re-render touches only the pages of the pixels it changes) plus ``p
                     the light's box (:func:`stages.shafts.scene_free_pixels`): the update
                     casts its rays at the objects only (False everywhere when the Pixel
                     Data Array was built without the scene, or read from an older one)
+``light_intensity`` float32 (H, W, 3), photo radiance units x m^2: the light's intensity
+                    toward the pixel's point from its centre (0 where it sees nothing;
+                    only when built with the light's intensity function)
 ==================  ==================================================================
 
 ``scene_free`` holds for the scene, light box and ray offset it was computed with: the
 header keeps a digest of the scene's triangles, and :meth:`PixelData.scene_free_for` gives it
-only to an update with the same scene and offset and a light inside the box.
+only to an update with the same scene and offset and a light inside the box; likewise
+``light_intensity`` holds for one light, and :meth:`PixelData.light_intensity_for` gives it
+only to an update whose light is at the same position and gives the same intensity at a few
+of the pixels asked for (a spot check: a Pixel Data Array read for another light or
+goniometric falls back to computing it).
 """
 
 from __future__ import annotations
@@ -57,6 +64,7 @@ from stages.shadow_rays import (  # noqa: F401 (re-exported: the update of a Pix
     direct_change,
     direct_one_sample,
     direct_visibility,
+    intensity_toward,
     light_sample_index,
     make_light,
 )
@@ -83,11 +91,22 @@ ARRAYS = {
     "E_indirect_stderr": np.float32,
     "radiance": np.float32,
     "scene_free": np.bool_,
+    "light_intensity": np.float32,
 }
 """The per-pixel arrays and their dtypes."""
 
 OPTIONAL = ("scene_free",)
 """Arrays an older Pixel Data Array may lack (read as all False: nothing skipped)."""
+
+ABSENT_OK = ("light_intensity",)
+"""Arrays a Pixel Data Array may lack altogether (not kept: the update computes them)."""
+
+SPOT_CHECKS = 8
+"""Pixels at which :meth:`PixelData.light_intensity_for` compares the kept intensity with
+the light's."""
+
+SPOT_RTOL = 1e-5
+"""Relative tolerance of that check (the kept values are float32: ~6e-8)."""
 
 _DIGESTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 """Scene digests per ray caster (:func:`scene_digest`), computed once."""
@@ -148,6 +167,29 @@ class PixelData:
             return None
         return np.asarray(free).reshape(-1)
 
+    def light_intensity_for(self, light: LightModel, flat_index: np.ndarray):
+        """float32 (N, 3) ``light_intensity`` at the pixels ``flat_index`` (N,) (flat, valid)
+        if it is that of ``light`` (its centre at this array's light position, and its
+        intensity function giving the kept values to :data:`SPOT_RTOL` at
+        :data:`SPOT_CHECKS` of the pixels, evenly spread over ``flat_index``), else None."""
+        kept = self.arrays.get("light_intensity")
+        idx = np.asarray(flat_index, np.int64).reshape(-1)
+        position = np.asarray(light.sampler.position, np.float64)
+        if kept is None or not np.array_equal(position, self.light_position):
+            return None
+        flat = np.asarray(kept).reshape(-1, 3)
+        values = np.take(flat, idx, axis=0)
+        if idx.size == 0:
+            return values
+        check = np.unique(np.linspace(0, idx.size - 1, min(SPOT_CHECKS, idx.size)).astype(int))
+        points = np.take(np.asarray(self.point).reshape(-1, 3), idx[check], axis=0)
+        want = intensity_toward(light.intensity_fn, position, points)
+        got = np.take(values, check, axis=0).astype(np.float64)
+        scale = SPOT_RTOL * max(float(np.abs(want).max()), 1e-300)
+        if want.shape != got.shape or not (np.abs(got - want) <= scale).all():
+            return None
+        return values
+
     def __getattr__(self, name: str) -> np.ndarray:
         arrays = self.__dict__.get("arrays", {})
         if name in arrays:
@@ -177,6 +219,7 @@ def pixel_data_from_render(
     ray_offset_m: float,
     block_size: int = 8,
     scene=None,
+    intensity_fn=None,
 ) -> PixelData:
     """Select a one-sample-per-pixel render's buffers and build the shaft hierarchy over them.
 
@@ -190,6 +233,9 @@ def pixel_data_from_render(
     block_size : int, leaf block edge of the hierarchy, pixels
     scene : optional RayCaster over the real geometry (the render's): ``scene_free`` is
         computed against its triangles (without it, all False)
+    intensity_fn : optional, the light's ``I(dir_in_world) -> (N, 3)``
+        (:class:`stages.shadow_rays.LightModel`): ``light_intensity`` is kept (12 bytes a
+        pixel), else not
 
     Returns
     -------
@@ -246,6 +292,14 @@ def pixel_data_from_render(
             hierarchy, triangles, arrays["normal"], float(ray_offset_m)
         )
         digest = scene_digest(scene)
+    if intensity_fn is not None:
+        centre = np.asarray(light_position, np.float64).reshape(3)
+        kept = np.zeros((H * W, 3), np.float32)
+        seen = np.flatnonzero(arrays["valid"].reshape(-1))
+        kept[seen] = intensity_toward(
+            intensity_fn, centre, arrays["point"].reshape(-1, 3)[seen]
+        ).astype(np.float32)
+        arrays["light_intensity"] = kept.reshape(H, W, 3)
     return PixelData(
         arrays=arrays,
         hierarchy=hierarchy,
@@ -317,6 +371,8 @@ def load_pixel_data(directory: Path, mmap: bool = True) -> PixelData:
     H, W = int(meta["height"]), int(meta["width"])
     arrays = {}
     for name in ARRAYS:
+        if name in ABSENT_OK and not (directory / f"{name}.npy").exists():
+            continue
         if name in OPTIONAL and not (directory / f"{name}.npy").exists():
             arrays[name] = np.zeros((H, W), ARRAYS[name])
             continue

@@ -238,6 +238,7 @@ def direct_change(
     scene: RayCaster,
     ray_offset_m: float,
     scene_free: np.ndarray | None = None,
+    intensity: np.ndarray | None = None,
 ) -> DirectChange:
     """The direct light the objects take from surface points (shadow rays, fused passes).
 
@@ -266,6 +267,9 @@ def direct_change(
     scene_free : optional bool (N,): points the scene cannot shadow (no scene triangle meets
         their segments to the light's box: :func:`stages.shafts.scene_free_pixels`); their
         rays an object blocks are taken as free of the scene without casting them
+    intensity : optional float (N, 3): the light's intensity toward the points from its
+        centre (:func:`intensity_toward`, e.g. kept in the Pixel Data Array), else computed
+        at the points that change
 
     Returns
     -------
@@ -284,6 +288,8 @@ def direct_change(
             scene_free = _ALL_FREE
         elif not scene_free.any():
             scene_free = None
+    if intensity is not None and np.shape(intensity) != (N, 3):
+        raise ShadowRayError(f"intensity must have shape ({N}, 3), got {np.shape(intensity)}")
     n = light.samples_for(n_samples)
     w = light.sampler.weights(n)
     eps = float(ray_offset_m)
@@ -320,7 +326,10 @@ def direct_change(
         idx = np.flatnonzero(G > 0)
         if idx.size:
             rows = idx + sl.start
-            I_c = _intensity_toward(light, np.take(x, rows, axis=0))
+            if intensity is None:
+                I_c = _intensity_toward(light, np.take(x, rows, axis=0))
+            else:
+                I_c = np.take(intensity, rows, axis=0).astype(np.float64)
             if I_c.shape != (idx.size, 3) or not np.isfinite(I_c).all():
                 raise ShadowRayError("the light's intensity function gave NaN or a wrong shape")
             changed[rows] = True
@@ -343,17 +352,23 @@ def direct_change(
     )
 
 
-def _intensity_toward(light: LightModel, x: np.ndarray) -> np.ndarray:
-    """The light's intensity (N, 3) toward points x (N, 3) from its centre (0 at a point on
-    the centre, which no shadow ray can reach)."""
-    u = x - light.sampler.position
+def intensity_toward(intensity_fn, position: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """float64 (N, 3): ``intensity_fn`` (see :class:`LightModel`) toward points x (N, 3)
+    world metres from the light's centre ``position`` (3,) (0 at a point on the centre,
+    which no shadow ray can reach)."""
+    u = np.asarray(x, dtype=np.float64) - position
     length = _unit_rows(u)
     away = length > 0
     if away.all():
-        return np.asarray(light.intensity_fn(u), dtype=np.float64)
+        return np.asarray(intensity_fn(u), dtype=np.float64)
     out = np.zeros((x.shape[0], 3))
-    out[away] = np.asarray(light.intensity_fn(u[away]), dtype=np.float64)
+    out[away] = np.asarray(intensity_fn(u[away]), dtype=np.float64)
     return out
+
+
+def _intensity_toward(light: LightModel, x: np.ndarray) -> np.ndarray:
+    """The light's intensity (N, 3) toward points x (N, 3) from its centre."""
+    return intensity_toward(light.intensity_fn, light.sampler.position, x)
 
 
 def _weighted_sums(g: np.ndarray, hit: np.ndarray, m: int, w: np.ndarray):
@@ -474,6 +489,7 @@ def adaptive_direct_change(
     max_rays: int,
     rel_stderr: float,
     scene_free: np.ndarray | None = None,
+    intensity: np.ndarray | None = None,
 ) -> DirectChange:
     """:func:`direct_change` with the paper's oracle choosing the rays per point.
 
@@ -487,7 +503,7 @@ def adaptive_direct_change(
         indirect), photo radiance units: the scale of the error allowed
     min_rays, max_rays : int, 1 <= min_rays <= max_rays
     rel_stderr : float > 0
-    scene_free : optional bool (N,), as for :func:`direct_change`
+    scene_free, intensity : optional, as for :func:`direct_change`
 
     Returns
     -------
@@ -519,6 +535,7 @@ def adaptive_direct_change(
             scene,
             ray_offset_m,
             None if scene_free is None else np.asarray(scene_free, bool)[todo],
+            None if intensity is None else np.asarray(intensity)[todo],
         )
         out.dE[todo], out.stderr[todo] = d.dE, d.stderr
         out.n_samples[todo], out.changed[todo] = d.n_samples, d.changed

@@ -185,15 +185,7 @@ def boxes_outside(shafts: Shafts, box_min: np.ndarray, box_max: np.ndarray) -> n
     outer side of one of its planes (so it meets no segment between the shaft's two boxes).
     """
     lo, hi = _as_box_list(box_min, box_max)
-    # Outside the union box on some axis
-    out = (lo[None, :, :] > shafts.box_max[:, None, :]).any(axis=2)
-    out |= (hi[None, :, :] < shafts.box_min[:, None, :]).any(axis=2)
-    # Outside a plane: its vertex nearest the inside is outside (the "n-vertex")
-    pos = np.maximum(shafts.normal, 0.0)
-    neg = np.minimum(shafts.normal, 0.0)
-    nearest = np.einsum("npc,mc->nmp", pos, lo) + np.einsum("npc,mc->nmp", neg, hi)
-    out |= (nearest > shafts.offset[:, None, :]).any(axis=2)
-    return out
+    return _outside_arrays(shafts.box_min, shafts.box_max, shafts.normal, shafts.offset, lo, hi)
 
 
 def _all_planes(shafts: Shafts) -> tuple[np.ndarray, np.ndarray]:
@@ -289,6 +281,37 @@ class ShaftHierarchy:
             shafts = make_shafts(lo, hi, self.light_min, self.light_max)
             self._cache[("shafts", k)] = shafts
         return shafts
+
+    def leaf_pixels(self) -> tuple[np.ndarray, np.ndarray]:
+        """The pixels of every leaf block, kept (~4 bytes per pixel): int32 (leaves,
+        block_size^2) flat pixel indices, row-major in the block and the leaves flat
+        row-major, and int64 (leaves,) the valid pixels of each. A slot outside the image or
+        on a pixel that sees nothing holds a valid pixel of the same leaf instead (a
+        duplicate, which every per-pixel test answers as it answers that pixel), or 0 in an
+        empty leaf (which no query reaches)."""
+        table = self._cache.get("leaf_pixels")
+        if table is None:
+            H, W = self.shape
+            b = self.block_size
+            hb, wb = self.level_min[0].shape[:2]
+            dtype = np.int32 if H * W < 2**31 else np.int64
+            flat = np.full((hb * b, wb * b), -1, dtype)
+            flat[:H, :W] = np.where(self.valid, np.arange(H * W, dtype=dtype).reshape(H, W), -1)
+            flat = flat.reshape(hb, b, wb, b).transpose(0, 2, 1, 3).reshape(hb * wb, b * b)
+            ok = flat >= 0
+            count = ok.sum(axis=1).astype(np.int64)
+            first = np.take_along_axis(flat, np.argmax(ok, axis=1)[:, None], axis=1)
+            flat = np.where(ok, flat, np.maximum(first, 0))
+            table = self._cache["leaf_pixels"] = (np.ascontiguousarray(flat), count)
+        return table
+
+    def level_live(self, k: int) -> np.ndarray:
+        """bool (nodes of level k,), flat row-major: the nodes with a valid pixel (kept)."""
+        live = self._cache.get(("live", k))
+        if live is None:
+            live = self.level_min[k][..., 0].reshape(-1) <= self.level_max[k][..., 0].reshape(-1)
+            self._cache[("live", k)] = live
+        return live
 
     @property
     def valid_pixels(self) -> int:
@@ -444,10 +467,16 @@ def _node_pixels(hierarchy: ShaftHierarchy, k: int, rows: np.ndarray, cols: np.n
 
 def _children(rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]):
     """The (up to 4) children of nodes (rows, cols) in a level of ``shape``."""
-    r = (2 * rows[:, None] + np.array([0, 0, 1, 1])).ravel()
-    c = (2 * cols[:, None] + np.array([0, 1, 0, 1])).ravel()
+    r = (2 * rows[:, None] + _CHILD_ROW).ravel()
+    c = (2 * cols[:, None] + _CHILD_COL).ravel()
     keep = (r < shape[0]) & (c < shape[1])
+    if keep.all():
+        return r, c
     return r[keep], c[keep]
+
+
+_CHILD_ROW, _CHILD_COL = np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])
+"""Offsets of a node's 4 children (row, column) in the level below."""
 
 
 def _walk(hierarchy: ShaftHierarchy) -> list[int]:
@@ -542,20 +571,20 @@ def query_hierarchy(
     rows = np.zeros(1, np.int64)
     cols = np.zeros(1, np.int64)
     n_valid = hierarchy.valid_pixels
+    walk = _walk(hierarchy)
     top = hierarchy.levels - 1
-    for k in _walk(hierarchy):
-        w_k = hierarchy.level_min[k].shape[1]
-        node = rows * w_k + cols
-        lo = np.take(hierarchy.level_min[k].reshape(-1, 3), node, axis=0)
-        live = np.flatnonzero(
-            lo[:, 0] <= np.take(hierarchy.level_max[k].reshape(-1, 3)[:, 0], node)
-        )
-        rows, cols, node = np.take(rows, live), np.take(cols, live), np.take(node, live)
-        shafts = hierarchy.level_shafts(k).take(node)
-        passed = ~boxes_outside(shafts, lo_obj, hi_obj)  # (nodes, objects)
+    for k in walk:
+        node = rows * hierarchy.level_min[k].shape[1] + cols
+        live = np.take(hierarchy.level_live(k), node)
+        if not live.all():
+            live = np.flatnonzero(live)
+            rows, cols, node = np.take(rows, live), np.take(cols, live), np.take(node, live)
+        shafts = hierarchy.level_shafts(k)
+        passed = ~_nodes_outside(shafts, node, lo_obj, hi_obj)  # (nodes, objects)
         tested.append(int(rows.size))
-        hit = passed.any(axis=1)
-        rows, cols, passed = rows[hit], cols[hit], passed[hit]
+        hit = passed.any(axis=1) if n_obj > 1 else passed[:, 0]
+        if not hit.all():
+            rows, cols, node, passed = rows[hit], cols[hit], node[hit], passed[hit]
         if k <= FALLBACK_LEVEL and rows.size * (b << k) ** 2 > max_fraction * n_valid:
             # Most of the image may change: culling further would cost more than it saves
             area = _node_pixels(hierarchy, k, rows, cols)
@@ -575,10 +604,13 @@ def query_hierarchy(
                 )
         if k == top and k > 0 and rows.size:
             # Past the root: every node of the first level walked (its descendants there)
-            rows, cols = _all_nodes(hierarchy, _walk(hierarchy)[1])
+            rows, cols = _all_nodes(hierarchy, walk[1])
         elif k > 0:
             rows, cols = _children(rows, cols, hierarchy.level_min[k - 1].shape[:2])
-    leaf_shafts = shafts.take(hit)
+    leaf_id = node  # the leaves left (level 0 is walked last)
+    leaf_shafts = shafts.take(leaf_id) if tris is not None else None
+    box_min = np.take(shafts.box_min, leaf_id, axis=0)
+    box_max = np.take(shafts.box_max, leaf_id, axis=0)
 
     # Leaves: each object's part inside each leaf's shaft, bounded (by its triangles if given)
     n_leaf = rows.size
@@ -589,8 +621,7 @@ def query_hierarchy(
         if sel.size == 0:
             continue
         if tris is None:
-            lo_m = np.broadcast_to(lo_obj[m], (sel.size, 3))
-            hi_m = np.broadcast_to(hi_obj[m], (sel.size, 3))
+            lo_m, hi_m = lo_obj[m], hi_obj[m]
         else:
             sub = leaf_shafts.take(sel)
             inside = ~triangles_outside(sub, tris[m])  # (sel, T_m)
@@ -598,12 +629,17 @@ def query_hierarchy(
             t_lo, t_hi = tris[m].min(axis=1), tris[m].max(axis=1)
             lo_m = np.where(inside[:, :, None], t_lo[None], np.inf).min(axis=1)
             hi_m = np.where(inside[:, :, None], t_hi[None], -np.inf).max(axis=1)
-        clip_lo[sel, m] = np.maximum(lo_m, leaf_shafts.box_min[sel])
-        clip_hi[sel, m] = np.minimum(hi_m, leaf_shafts.box_max[sel])
+        if sel.size == n_leaf:
+            clip_lo[:, m] = np.maximum(lo_m, box_min)
+            clip_hi[:, m] = np.minimum(hi_m, box_max)
+        else:
+            clip_lo[sel, m] = np.maximum(lo_m, np.take(box_min, sel, axis=0))
+            clip_hi[sel, m] = np.minimum(hi_m, np.take(box_max, sel, axis=0))
     nonempty = (clip_lo <= clip_hi).all(axis=2)  # (leaves, objects)
     keep = nonempty.any(axis=1)
-    rows, cols = rows[keep], cols[keep]
-    clip_lo, clip_hi, nonempty = clip_lo[keep], clip_hi[keep], nonempty[keep]
+    if not keep.all():
+        rows, cols, leaf_id = rows[keep], cols[keep], leaf_id[keep]
+        clip_lo, clip_hi, nonempty = clip_lo[keep], clip_hi[keep], nonempty[keep]
     mask = np.zeros((H, W), bool)
     leaf_blocks = int(rows.size)
     if rows.size and not per_pixel:
@@ -611,36 +647,9 @@ def query_hierarchy(
             mask[r * b : (r + 1) * b, c * b : (c + 1) * b] = True
         mask &= hierarchy.valid
     elif rows.size:
-        # Single pixels of the surviving leaves, each with its own shaft to the light
-        dv, du = np.divmod(np.arange(b * b), b)
-        pv = (rows[:, None] * b + dv[None]).ravel()
-        pu = (cols[:, None] * b + du[None]).ravel()
-        leaf = np.repeat(np.arange(rows.size), b * b)
-        keep = (pv < H) & (pu < W)
-        flat = pv * W + pu
-        keep[keep] = hierarchy.valid.reshape(-1)[flat[keep]]
-        keep = np.flatnonzero(keep)
-        flat, leaf = np.take(flat, keep), np.take(leaf, keep)
-        # The points as 3 contiguous coordinate rows (the tests run column by column)
-        x = np.take(np.asarray(hierarchy.points).reshape(-1, 3), flat, axis=0).T.copy()
-        hit = np.zeros(flat.size, bool)
-        for m in range(n_obj):
-            sel = np.flatnonzero(np.take(nonempty[:, m], leaf) & ~hit)
-            if sel.size == 0:
-                continue
-            tested.append(int(sel.size))
-            x_m = np.take(x, sel, axis=1)
-            if spheres is not None:
-                near = _sphere_meets_shaft(x_m, spheres[0][m], spheres[1][m], hierarchy)
-                sel, x_m = np.compress(near, sel), np.compress(near, x_m, axis=1)
-            inside = _segment_meets_box(
-                x_m,
-                np.take(clip_lo[:, m], np.take(leaf, sel), axis=0),
-                np.take(clip_hi[:, m], np.take(leaf, sel), axis=0),
-                hierarchy,
-            )
-            hit[sel[inside]] = True
-        mask.reshape(-1)[flat[hit]] = True
+        tested.extend(
+            _pixels_meeting_objects(hierarchy, leaf_id, nonempty, clip_lo, clip_hi, spheres, mask)
+        )
     seconds = time.perf_counter() - t0
     result = ShaftQuery(
         mask=mask,
@@ -660,56 +669,143 @@ def query_hierarchy(
     return result
 
 
-def _segment_meets_box(points, lo, hi, hierarchy: ShaftHierarchy) -> np.ndarray:
-    """bool (N,): the box (lo, hi) (N, 3) may meet the hull of each point and the light's box.
+def _nodes_outside(shafts: Shafts, node: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """bool (nodes, M): :func:`boxes_outside` of the shafts ``node`` of ``shafts`` and
+    checked boxes (M, 3), without the checks (the walk's boxes are checked once)."""
+    return _outside_arrays(
+        np.take(shafts.box_min, node, axis=0),
+        np.take(shafts.box_max, node, axis=0),
+        np.take(shafts.normal, node, axis=0),
+        np.take(shafts.offset, node, axis=0),
+        lo,
+        hi,
+    )
 
-    A point of that hull is p + t (l - p) with l in the light's box, i.e. within t x (the
-    box's half-size) of the segment from p to the box's centre, per axis: so the hull meets
-    the box only if that segment meets the box grown by the light's half-size (and the
-    points' padding). A slab test per point (a pixel's shaft, conservatively), one axis at a
-    time on ``points`` given as coordinate rows (3, N).
+
+def _outside_arrays(box_min, box_max, normal, offset, lo, hi) -> np.ndarray:
+    """The test of :func:`boxes_outside` on the shafts' arrays and boxes (M, 3)."""
+    # Outside the union box on some axis
+    out = (lo[None, :, :] > box_max[:, None, :]).any(axis=2)
+    out |= (hi[None, :, :] < box_min[:, None, :]).any(axis=2)
+    # Outside a plane: its vertex nearest the inside is outside (the "n-vertex")
+    pos = np.maximum(normal, 0.0)
+    neg = np.minimum(normal, 0.0)
+    nearest = np.einsum("npc,mc->nmp", pos, lo) + np.einsum("npc,mc->nmp", neg, hi)
+    out |= (nearest > offset[:, None, :]).any(axis=2)
+    return out
+
+
+def _pixels_meeting_objects(hierarchy, leaf_id, nonempty, clip_lo, clip_hi, spheres, mask):
+    """Set ``mask`` (H, W) at the valid pixels of the leaves ``leaf_id`` whose own shafts may
+    meet an object: its bounding sphere (if ``spheres``) and its part clipped to the leaf
+    (``clip_lo``, ``clip_hi`` (leaves, M, 3), where ``nonempty`` (leaves, M)).
+
+    Every slot of the leaves is tested at once as (leaves, slots) arrays, the leaves'
+    boxes broadcast over their slots (a slot off the image holds a duplicate of a valid
+    pixel: :meth:`ShaftHierarchy.leaf_pixels`); the box test runs only on the pixels the
+    sphere test leaves. Returns the valid pixels tested per object.
     """
+    table, count = hierarchy.leaf_pixels()
+    pix = np.take(table, leaf_id, axis=0)  # (leaves, slots)
+    n_leaf, slots = pix.shape
+    # The points as 3 contiguous coordinate rows (3, leaves, slots)
+    x = np.take(np.asarray(hierarchy.points).reshape(-1, 3), pix.reshape(-1), axis=0)
+    x = x.T.reshape(3, n_leaf, slots).copy()
     lc = 0.5 * (hierarchy.light_min + hierarchy.light_max)
     grow = 0.5 * (hierarchy.light_max - hierarchy.light_min) + hierarchy.pad_m
-    n = points.shape[1]
+    h = 0.5 * float(np.linalg.norm(hierarchy.light_max - hierarchy.light_min))
+    n_obj = nonempty.shape[1]
+    hit = np.zeros((n_leaf, slots), bool)
+    tested = []
+    for m in range(n_obj):
+        on = np.flatnonzero(nonempty[:, m]) if n_obj > 1 else None
+        if on is not None and on.size == 0:
+            continue
+        x_m = x if on is None else np.take(x, on, axis=1)
+        tested.append(int(count[leaf_id].sum() if on is None else count[leaf_id[on]].sum()))
+        if spheres is None:
+            meets = np.ones(x_m.shape[1:], bool)
+        else:
+            meets = _sphere_meets_segments(x_m, lc, spheres[0][m], spheres[1][m], h, hierarchy)
+        # The box test on the pixels left: slot s of leaf l is flat l * slots + s
+        idx = np.flatnonzero(meets)
+        leaf = idx // slots
+        p = [np.take(x_m[a].reshape(-1), idx) for a in range(3)]
+        lo_m, hi_m = clip_lo[:, m], clip_hi[:, m]
+        if on is not None:
+            lo_m, hi_m = np.take(lo_m, on, axis=0), np.take(hi_m, on, axis=0)
+        inside = _segments_meet_boxes(
+            p,
+            lc,
+            [np.take(lo_m[:, a] - grow[a], leaf) for a in range(3)],
+            [np.take(hi_m[:, a] + grow[a], leaf) for a in range(3)],
+        )
+        idx = np.compress(inside, idx)
+        if on is not None:
+            idx = on[idx // slots] * slots + idx % slots
+        hit.reshape(-1)[idx] = True
+    mask.reshape(-1)[pix[hit]] = True
+    return tested
+
+
+def _segments_meet_boxes(p, lc, lo_g, hi_g) -> np.ndarray:
+    """bool (N,): the segment from each point to the light box's centre ``lc`` (3,) meets
+    its box grown by the light's half-size and the points' padding (``lo_g``, ``hi_g``: 3
+    arrays (N,) each, the grown box per axis): a pixel's shaft test, conservatively. A point
+    of the hull of p and the light's box is p + t (l - p) with l in the box, i.e. within
+    t x (the box's half-size) of the segment from p to the box's centre, per axis; so the
+    hull meets the box only if that segment meets the grown box. A slab test, one axis at a
+    time; ``p``: 3 coordinate arrays (N,)."""
+    n = p[0].size
     enter = np.zeros(n)
     leave = np.ones(n)
     for a in range(3):
-        p = points[a]
-        d = lc[a] - p
-        lo_g = lo[:, a] - grow[a] - p
-        hi_g = hi[:, a] + grow[a] - p
+        d = lc[a] - p[a]
+        lo_a = lo_g[a] - p[a]
+        hi_a = hi_g[a] - p[a]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t0, t1 = lo_g / d, hi_g / d
+            t0, t1 = lo_a / d, hi_a / d
         near, far = np.minimum(t0, t1), np.maximum(t0, t1)
         flat = np.abs(d) < 1e-300  # the segment is parallel to this slab: inside it or not
         if flat.any():
-            inside = (lo_g[flat] <= 0) & (hi_g[flat] >= 0)
+            inside = (lo_a[flat] <= 0) & (hi_a[flat] >= 0)
             near[flat] = np.where(inside, -np.inf, np.inf)
             far[flat] = np.where(inside, np.inf, -np.inf)
         np.maximum(enter, near, out=enter)
         np.minimum(leave, far, out=leave)
-    return (enter <= leave) & (lo[:, 0] <= hi[:, 0])
+    return enter <= leave
 
 
-def _sphere_meets_shaft(points, centre, radius, hierarchy: ShaftHierarchy) -> np.ndarray:
-    """bool (N,): the sphere may meet the hull of each point (padded) and the light's box.
+def _sphere_meets_segments(x, lc, centre, radius, h, hierarchy) -> np.ndarray:
+    """bool x.shape[1:]: the sphere may meet the hull of each point (padded) and the light's
+    box: a point of that hull is within t x h of the segment from the point to the light
+    box's centre ``lc`` (h: the box's half-diagonal, t in [0, 1] along the segment), so the
+    sphere can meet it only if its centre lies within radius + h + pad of that segment
+    (here + 2 pad: one of slack). ``x``: coordinate rows (3, ...).
 
-    A point of that hull is within t x h of the segment from the point to the box's centre
-    (h: the box's half-diagonal, t in [0, 1] along the segment), so the sphere can meet it
-    only if its centre lies within radius + h + pad of that segment. ``points`` are
-    coordinate rows (3, N).
+    With d = lc - x and k = centre - lc, the segment's point nearest the centre is
+    x + t d, t = clip(1 + k.d / |d|^2, 0, 1), and its squared gap |s d - k|^2 (s = t - 1)
+    is s (s |d|^2 - 2 k.d) + |k|^2: fewer passes than the direct form, and its round-off
+    (~1e-16 of |k|^2) is far below the test's slack of one padding.
     """
-    lc = 0.5 * (hierarchy.light_min + hierarchy.light_max)
-    h = 0.5 * float(np.linalg.norm(hierarchy.light_max - hierarchy.light_min))
-    centre = np.asarray(centre, dtype=np.float64)
-    d = [lc[a] - points[a] for a in range(3)]
-    c = [centre[a] - points[a] for a in range(3)]
-    length2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    t = (c[0] * d[0] + c[1] * d[1] + c[2] * d[2]) / np.maximum(length2, 1e-300)
-    np.clip(t, 0.0, 1.0, out=t)
-    gap2 = sum((t * d[a] - c[a]) ** 2 for a in range(3))
-    return gap2 <= (radius + h + 2.0 * hierarchy.pad_m) ** 2
+    k = np.asarray(centre, dtype=np.float64) - lc
+    d = np.subtract(lc[0], x[0])
+    L2 = d * d
+    kd = d * k[0]
+    for a in (1, 2):
+        np.subtract(lc[a], x[a], out=d)
+        kd += d * k[a]
+        d *= d
+        L2 += d
+    s = np.maximum(L2, 1e-300)
+    np.divide(kd, s, out=s)
+    np.clip(s, -1.0, 0.0, out=s)
+    L2 *= s
+    kd *= 2.0
+    L2 -= kd
+    L2 *= s  # the squared gap minus |k|^2
+    reach = radius + h + 2.0 * hierarchy.pad_m
+    return L2 <= reach * reach - float(k @ k)
 
 
 # ----------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ difference of two renders of the photo with different seeds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -43,6 +44,7 @@ from stages.shadow_rays import (
     LightModel,
     direct_change,
     direct_visibility,
+    intensity_toward,
     light_points,
     light_sample_index,
     make_light,
@@ -131,7 +133,13 @@ def room(example_room):
         ray_offset_m=RAY_OFFSET_M,
     )
     pixel_data = pixel_data_from_render(
-        render, position, extent, shadow_rays=4, ray_offset_m=RAY_OFFSET_M, scene=scene
+        render,
+        position,
+        extent,
+        shadow_rays=4,
+        ray_offset_m=RAY_OFFSET_M,
+        scene=scene,
+        intensity_fn=intensity,
     )
     spec = manifest["render"]["objects"][0]
     sphere = trimesh.load(bundle / spec["mesh"], force="mesh")
@@ -394,6 +402,45 @@ def test_pixel_data_round_trip_is_memory_mapped(room, tmp_path):
     assert back.scene_digest == pd.scene_digest != ""
     for lo_a, lo_b in zip(pd.hierarchy.level_min, back.hierarchy.level_min, strict=True):
         np.testing.assert_array_equal(lo_a, lo_b)
+
+
+def test_kept_light_intensity_serves_only_its_light(room):
+    """The Pixel Data Array's intensity toward each pixel is used by an update with the same
+    light (the composite then agrees with computing it to float32 round-off) and refused for
+    a light of another goniometric or position, or when it was not kept."""
+    pd, light = room["pixel_data"], room["light"]
+    cand = np.flatnonzero(np.asarray(pd.valid).reshape(-1))[::97]
+    kept = pd.light_intensity_for(light, cand)
+    want = intensity_toward(
+        light.intensity_fn, light.sampler.position, np.asarray(pd.point).reshape(-1, 3)[cand]
+    )
+    assert kept is not None and kept.dtype == np.float32
+    np.testing.assert_allclose(kept, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
+    brighter = dataclasses.replace(light, intensity_fn=lambda d: 1.5 * light.intensity_fn(d))
+    assert pd.light_intensity_for(brighter, cand) is None
+    moved = make_light(
+        light.intensity_fn,
+        light.sampler.position + [0.0, 0.0, 0.01],
+        light.sampler.extent,
+        16,
+        np.random.default_rng(0),
+    )
+    assert pd.light_intensity_for(moved, cand) is None
+    without = dataclasses.replace(
+        pd, arrays={k: v for k, v in pd.arrays.items() if k != "light_intensity"}
+    )
+    assert without.light_intensity_for(light, cand) is None
+    # The update with the kept intensity, with it refused, and without it
+    runs = [
+        insert(dict(room, pixel_data=p, light=lt), [room["object"]], indirect=False, supersample=1)
+        for p, lt in ((pd, light), (without, light), (pd, brighter))
+    ]
+    assert runs[0].figures["pixels_changed"] > 100
+    np.testing.assert_array_equal(runs[0].changed, runs[1].changed)
+    np.testing.assert_allclose(runs[0].composite, runs[1].composite, rtol=1e-6, atol=1e-7)
+    # The brighter light's refused intensity is computed: a deeper shadow, same pixels
+    ch = runs[0].changed
+    np.testing.assert_allclose(runs[2].dL[ch], 1.5 * runs[1].dL[ch], rtol=1e-5, atol=1e-7)
 
 
 def test_resolve_averages_sub_pixels():

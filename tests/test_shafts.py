@@ -242,3 +242,27 @@ def test_scene_free_pixels_have_no_blocked_shadow_ray(room_view, extent):
         blocked_any[hit] |= scene.occluded(origins[hit], d, 0.0, dist - RAY_OFFSET_M)
     assert not (blocked_any & free).any()
     assert free.sum() > 0.8 * hit.sum() and blocked_any.sum() > 1000
+
+
+def test_leaf_pixel_table_holds_each_valid_pixel_once_per_leaf(room_view):
+    """Every valid pixel sits in its own leaf's row of the table, and the other slots hold
+    valid pixels of the same leaf (duplicates the per-pixel tests answer alike)."""
+    cam, scene, points, normals, hit = room_view
+    H, W = cam.height, cam.width
+    valid = hit.reshape(H, W).copy()
+    valid[:5, :] = False  # an empty band and ragged edges
+    valid[:, -3:] = False
+    h = build_hierarchy(points.reshape(H, W, 3), valid, [2.0, 2.0, 2.5], [0.2, 0.2, 0.0])
+    table, count = h.leaf_pixels()
+    b = h.block_size
+    w0 = h.level_min[0].shape[1]
+    v, u = np.divmod(table.astype(np.int64), W)
+    leaf = np.arange(table.shape[0])[:, None]
+    live = count > 0
+    assert table.shape == (h.level_min[0][..., 0].size, b * b)
+    assert (valid.reshape(-1)[table[live]]).all()
+    assert ((v // b) * w0 + u // b == leaf)[live].all()
+    assert count.sum() == valid.sum()
+    for r in np.flatnonzero(live)[:50]:
+        assert len(np.unique(table[r])) == count[r]
+    np.testing.assert_array_equal(count, [valid.reshape(-1)[np.unique(t)].sum() for t in table])

@@ -28,7 +28,7 @@ class PixelDataParams(StageParams):
 
 @stage(
     name="pixel_data",
-    version="3",  # scene_free: the pixels the scene cannot shadow
+    version="4",  # light_intensity: the light's intensity toward each pixel
     inputs={
         "view": "render.view",
         "cameras": "cameras",
@@ -69,7 +69,7 @@ class InsertParams(StageParams):
 
 @stage(
     name="insert_objects",
-    version="3",  # fused shadow-ray chunks (float32 rounding moves a few sub-pixel rays)
+    version="4",  # the light's intensity from the Pixel Data Array (float32)
     inputs={
         "request": "render.request",
         "pixel_data": "pixel_data",

@@ -115,6 +115,7 @@ def run_pixel_data(ctx: StageContext) -> None:
         ray_offset_m=offset,
         block_size=prm.block_size,
         scene=caster,
+        intensity_fn=light.intensity_world,
     )
     save_pixel_data(data, ctx.output("pixel_data"))
     ctx.figures.update(
