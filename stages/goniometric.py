@@ -40,6 +40,7 @@ RGB uses the Rec. 709 / sRGB weights ``LUMA_709``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from typing import Literal
 
@@ -97,7 +98,7 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise GoniometricError(f"{what} must have shape (N, 3), got {v.shape}")
-    n = np.linalg.norm(v, axis=1)
+    n = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
     bad = ~np.isfinite(n) | (n < 1e-12)
     if bad.any():
         raise GoniometricError(f"{what}: row {int(np.argmax(bad))} is zero or not finite")
@@ -107,9 +108,36 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
 def angles_from_dir(dir_in_luminaire: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Type C angles of unit directions: ``gamma_deg`` in [0, 180], ``phi_deg`` in [0, 360)."""
     d = _unit(dir_in_luminaire, "dir_in_luminaire")
-    gamma = np.degrees(np.arccos(np.clip(-d[:, 2], -1.0, 1.0)))
-    phi = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360.0
-    return gamma, phi
+    return _gamma_of(d), _phi_of(d)
+
+
+def _gamma_of(unit: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip(-unit[:, 2], -1.0, 1.0)))
+
+
+def _phi_of(unit: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arctan2(unit[:, 1], unit[:, 0])) % 360.0
+
+
+def _cell(grid: np.ndarray, uniform: bool, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Interval ``i`` (N,) of an ascending grid holding each x, in [0, len - 2], and the
+    fraction (N, 1) of x across it, clipped to [0, 1]. A ``uniform`` grid is indexed by
+    division (round-off can pick the neighbouring interval at a node, where the clipped
+    fraction then gives the node's own value), any other by binary search."""
+    if uniform:
+        i = ((x - grid[0]) * (1.0 / (grid[1] - grid[0]))).astype(np.intp)
+    else:
+        i = np.searchsorted(grid, x, side="right") - 1
+    np.clip(i, 0, grid.size - 2, out=i)
+    lo = np.take(grid, i)
+    t = (x - lo) / (np.take(grid, i + 1) - lo)
+    np.clip(t, 0.0, 1.0, out=t)
+    return i, t[:, None]
+
+
+def _is_uniform(grid: np.ndarray) -> bool:
+    step = np.diff(grid)
+    return bool(step.size and np.all(np.abs(step - step[0]) <= 1e-9 * step[0]))
 
 
 def dir_from_angles(gamma_deg: np.ndarray, phi_deg: np.ndarray) -> np.ndarray:
@@ -242,22 +270,34 @@ class Goniometric:
 
     def _interp(self, table: np.ndarray, dir_in_luminaire: np.ndarray) -> np.ndarray:
         """Bilinear in (gamma, phi), periodic in phi; table (Ng, Np, C) -> (N, C)."""
-        gamma, phi = angles_from_dir(dir_in_luminaire)
-        g = self.gamma_deg
-        i = np.clip(np.searchsorted(g, gamma, side="right") - 1, 0, g.size - 2)
-        t = np.clip((gamma - g[i]) / (g[i + 1] - g[i]), 0.0, 1.0)[:, None]
+        d = _unit(dir_in_luminaire, "dir_in_luminaire")
+        i, t = _cell(self.gamma_deg, self._uniform[0], _gamma_of(d))
+        n_phi = self.phi_deg.size
+        flat = table.reshape(-1, table.shape[2])
+        if n_phi == 1:
+            return (1 - t) * np.take(flat, i, axis=0) + t * np.take(flat, i + 1, axis=0)
         p = self.phi_deg
-        if p.size == 1:
-            return (1 - t) * table[i, 0] + t * table[i + 1, 0]
-        pe = np.concatenate([p, [p[0] + 360.0]])
+        pe = self._phi_closed
+        phi = _phi_of(d)
         phi = np.where(phi < p[0], phi + 360.0, phi)
-        j = np.clip(np.searchsorted(pe, phi, side="right") - 1, 0, p.size - 1)
-        s = np.clip((phi - pe[j]) / (pe[j + 1] - pe[j]), 0.0, 1.0)[:, None]
-        j1 = (j + 1) % p.size
-        v = table
-        return (1 - t) * ((1 - s) * v[i, j] + s * v[i, j1]) + t * (
-            (1 - s) * v[i + 1, j] + s * v[i + 1, j1]
-        )
+        j, s = _cell(pe, self._uniform[1], phi)
+        np.minimum(j, n_phi - 1, out=j)
+        j1 = j + 1
+        j1[j1 == n_phi] = 0
+        row0, row1 = i * n_phi, (i + 1) * n_phi
+        v00, v01 = np.take(flat, row0 + j, axis=0), np.take(flat, row0 + j1, axis=0)
+        v10, v11 = np.take(flat, row1 + j, axis=0), np.take(flat, row1 + j1, axis=0)
+        return (1 - t) * ((1 - s) * v00 + s * v01) + t * ((1 - s) * v10 + s * v11)
+
+    @functools.cached_property
+    def _phi_closed(self) -> np.ndarray:
+        """The phi grid with its first plane again at +360 degrees (the periodic seam)."""
+        return np.concatenate([self.phi_deg, [self.phi_deg[0] + 360.0]])
+
+    @functools.cached_property
+    def _uniform(self) -> tuple[bool, bool]:
+        """Whether the gamma grid and the closed phi grid are evenly spaced."""
+        return _is_uniform(self.gamma_deg), _is_uniform(self._phi_closed)
 
     def intensity_world(self, dir_in_world: np.ndarray, luminaire_from_world) -> np.ndarray:
         """RGB intensity (N, 3) for world directions, given the 3x3 rotation whose rows are the
