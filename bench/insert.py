@@ -204,7 +204,7 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
             intensity_fn=intensity,
         )
         # A photo at this resolution: the model's own render (the bench measures the update)
-        photo = np.asarray(render.radiance, np.float64)
+        photo = np.asarray(render.radiance, np.float32)  # float32, as the pipeline reads it
         valid = np.flatnonzero(np.asarray(pd.valid).ravel())
         print(
             f"\n=== {W}x{H}: Pixel Data Array {pd.bytes_per_pixel:.0f} bytes/pixel "
