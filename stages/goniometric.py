@@ -280,8 +280,7 @@ class Goniometric:
         pe = self._phi_closed
         phi = _phi_of(d)
         phi = np.where(phi < p[0], phi + 360.0, phi)
-        j, s = _cell(pe, self._uniform[1], phi)
-        np.minimum(j, n_phi - 1, out=j)
+        j, s = _cell(pe, self._uniform[1], phi)  # j <= n_phi - 1: pe has n_phi + 1 nodes
         j1 = j + 1
         j1[j1 == n_phi] = 0
         row0, row1 = i * n_phi, (i + 1) * n_phi

@@ -153,26 +153,34 @@ def _bound(name: str, value: float | np.ndarray, n: int) -> np.ndarray:
         arr = arr.astype(np.float64)
     if arr.ndim != 0 and arr.shape != (n,):
         raise RayCastError(f"{name} must be a scalar or shape ({n},), got shape {arr.shape}")
+    if arr.ndim == 0:
+        _check_bound(name, arr, 0)
     return arr
 
 
-def _bounds_at(tnear: np.ndarray, tfar: np.ndarray, sl: slice) -> tuple[np.ndarray, np.ndarray]:
-    """The chunk ``sl`` of both bounds, checked: no NaN, tnear finite and >= 0.
+def _check_bound(name: str, values: np.ndarray, offset: int) -> None:
+    """No NaN in a bound (and ``tnear`` finite and >= 0); errors name the first bad ray by
+    its index in the whole batch (``offset`` + its index in ``values``)."""
+    nan = np.isnan(values)
+    if nan.any():
+        raise RayCastError(f"{name} has NaN at ray {offset + int(np.argmax(nan.ravel()))}")
+    if name == "tnear":
+        bad = (~np.isfinite(values) | (values < 0)).ravel()
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise RayCastError(
+                f"tnear must be finite and >= 0, got {values.ravel()[first]} at ray "
+                f"{offset + first}"
+            )
 
-    Raises :class:`RayCastError` naming the first bad ray by its index in the whole batch.
-    """
-    offset = sl.start or 0
+
+def _bounds_at(tnear: np.ndarray, tfar: np.ndarray, sl: slice) -> tuple[np.ndarray, np.ndarray]:
+    """The chunk ``sl`` of both bounds, the per-ray ones checked (:func:`_check_bound`;
+    scalars were checked by :func:`_bound`)."""
     tn, tf = _at(tnear, sl), _at(tfar, sl)
     for name, b in (("tnear", tn), ("tfar", tf)):
-        nan = np.isnan(b)
-        if nan.any():
-            at = offset + int(np.flatnonzero(nan.ravel())[0]) if b.ndim else 0
-            raise RayCastError(f"{name} has NaN at ray {at}")
-    bad = ~np.isfinite(tn) | (tn < 0)
-    if bad.any():
-        first = int(np.flatnonzero(bad.ravel())[0])
-        at = offset + first if tn.ndim else 0
-        raise RayCastError(f"tnear must be finite and >= 0, got {tn.ravel()[first]} at ray {at}")
+        if b.ndim:
+            _check_bound(name, b, sl.start or 0)
     return tn, tf
 
 
@@ -192,10 +200,7 @@ def _check_batch(
     if not (np.issubdtype(o.dtype, np.number) and np.issubdtype(d.dtype, np.number)):
         raise RayCastError(f"origins and directions must be numeric, got {o.dtype}, {d.dtype}")
     n = o.shape[0]
-    tn, tf = _bound("tnear", tnear, n), _bound("tfar", tfar, n)
-    if tn.ndim == 0 and tf.ndim == 0:
-        _bounds_at(tn, tf, slice(0, n))
-    return o, d, tn, tf
+    return o, d, _bound("tnear", tnear, n), _bound("tfar", tfar, n)
 
 
 def _first_bad(what: str, bad: np.ndarray, offset: int) -> RayCastError:
