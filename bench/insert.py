@@ -23,38 +23,29 @@ Writes ``bench/insert_error_vs_time.png``. Run:
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from embreex import mesh_construction, rtcore_scene  # noqa: E402
 
-from stages.cameras import load_cameras  # noqa: E402
 from stages.direct_light import direct_irradiance  # noqa: E402
-from stages.form_factors import form_factors, stratified_triangle_points  # noqa: E402
-from stages.indirect import patch_solution  # noqa: E402
 from stages.insertion import (  # noqa: E402
     InsertedObject,
     InsertionSettings,
-    SceneRadiosity,
     build_instances,
     insert_objects,
 )
-from stages.mesh_io import load_polygon_mesh  # noqa: E402
-from stages.patches import make_patches  # noqa: E402
 from stages.pixel_data import pixel_data_from_render  # noqa: E402
-from stages.radiosity import solve_radiosity  # noqa: E402
-from stages.raycast import CompositeCaster, RayCaster  # noqa: E402
+from stages.raycast import CompositeCaster  # noqa: E402
 from stages.render_view import render_view  # noqa: E402
 from stages.shadow_rays import direct_change, make_light  # noqa: E402
-from tests.test_insertion import true_light  # noqa: E402
+from tests.test_insertion import load_example_room, room_radiosity  # noqa: E402
 
 SCENE = ROOT.parent / "shared" / "data" / "scenes" / "example-room"
 RAY_OFFSET_M = 1e-4
@@ -76,26 +67,6 @@ def scaled_camera(cam, width: int, height: int):
     return dataclasses.replace(
         cam, width=width, height=height, params=np.array([fx, fy, width / 2, height / 2])
     )
-
-
-def radiosity_cache(mesh, scene, light, intensity, rho_poly) -> SceneRadiosity:
-    """The room's radiosity solution (coarse patches), as insertion reads it from the cache."""
-    rng = np.random.default_rng(3)
-    patches = make_patches(mesh, PATCH_SIZE_M)
-    tri = patches.vertices[patches.triangles]
-    F = form_factors(
-        tri, RayCaster(patches.vertices, patches.triangles), rng=rng, normals=patches.normals
-    ).F
-    x = stratified_triangle_points(tri, 2, rng).reshape(-1, 3)
-    E = (
-        direct_irradiance(
-            x, np.repeat(patches.normals, 4, axis=0), intensity, light.sampler, scene, 8
-        )
-        .E.reshape(len(patches), 4, 3)
-        .mean(axis=1)
-    )
-    rho = rho_poly[patches.polygon]
-    return SceneRadiosity(patch_solution(patches, solve_radiosity(F, rho, E).B, F, rho), F, E)
 
 
 def timed(fn, repeats: int = 1):
@@ -136,27 +107,11 @@ def bare_embree_floor(mesh, obj: InsertedObject, pd, light, mask: np.ndarray, n:
 def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
     if not SCENE.is_dir():
         sys.exit(f"example room not found at {SCENE}")
-    bundle = SCENE / "bundle"
-    truth = json.loads((SCENE / "truth.json").read_text())
-    manifest = json.loads((bundle / "scene.json").read_text())
-    cam0 = load_cameras(bundle / "cameras")["view0"]
-    mesh = load_polygon_mesh(bundle / "geometry" / "scene.obj")
-    scene = RayCaster(mesh.vertices, mesh.faces)
-    gonio, frame = true_light(truth)
-    intensity = lambda d: gonio.intensity_world(d, frame)  # noqa: E731
-    position = np.asarray(truth["light_position"], np.float64)
-    extent = np.asarray(manifest["light"]["extent"], np.float64)
-    rho_poly = np.array([truth["reflectances"][n] for n in mesh.polygon_names])
-    light = make_light(intensity, position, extent, REFERENCE_RAYS, np.random.default_rng(0))
-    spec = manifest["render"]["objects"][0]
-    sphere = trimesh.load(bundle / spec["mesh"], force="mesh")
-    base = InsertedObject(
-        np.asarray(sphere.vertices),
-        np.asarray(sphere.faces),
-        np.asarray(spec["albedo"]),
-        np.asarray(spec["transform"]),
-        "sphere",
+    room = load_example_room(SCENE)
+    light = make_light(
+        room.intensity, room.position, room.extent, REFERENCE_RAYS, np.random.default_rng(0)
     )
+    base = room.sphere
     big = np.diag([2.0, 2.0, 2.0, 1.0])
     big[:3, 3] = [1.3, 2.4, 1.2]
     placements = {
@@ -172,21 +127,21 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
         f"example room, true light; reference {REFERENCE_RAYS} rays; times in ms (the update "
         f"and its floor best of {REPEATS}, the rest of 1)"
     )
-    t_rad, rad = timed(lambda: radiosity_cache(mesh, scene, light, intensity, rho_poly))
+    t_rad, rad = timed(lambda: room_radiosity(room, light, PATCH_SIZE_M, np.random.default_rng(3)))
     print(
         f"radiosity cache ({len(rad.solution.patches)} patches of {PATCH_SIZE_M} m): {t_rad:.1f} s"
     )
     for W, H in resolutions:
-        cam = scaled_camera(cam0, W, H)
+        cam = scaled_camera(room.camera, W, H)
         t_pd, render = timed(
             lambda cam=cam: render_view(
                 cam,
-                mesh,
-                scene,
-                rho_poly,
-                intensity,
-                position,
-                extent,
+                room.mesh,
+                room.scene,
+                room.rho_poly,
+                room.intensity,
+                room.position,
+                room.extent,
                 rad.solution,
                 rng=np.random.default_rng(1),
                 shadow_rays=2,
@@ -196,12 +151,12 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
         )
         pd = pixel_data_from_render(
             render,
-            position,
-            extent,
+            room.position,
+            room.extent,
             shadow_rays=2,
             ray_offset_m=RAY_OFFSET_M,
-            scene=scene,
-            intensity_fn=intensity,
+            scene=room.scene,
+            intensity_fn=room.intensity,
         )
         # A photo at this resolution: the model's own render (the bench measures the update)
         photo = np.asarray(render.radiance, np.float32)  # float32, as the pipeline reads it
@@ -217,17 +172,13 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
                 curve,
                 label,
                 base.moved(m),
+                room,
+                light,
                 pd,
                 photo,
                 cam,
-                mesh,
-                scene,
-                light,
-                rho_poly,
-                intensity,
                 rays,
                 cache,
-                W,
                 rad,
                 brute_times,
             )
@@ -235,24 +186,12 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
 
 
 def _placement(
-    curve,
-    label,
-    obj,
-    pd,
-    photo,
-    cam,
-    mesh,
-    scene,
-    light,
-    rho_poly,
-    intensity,
-    rays,
-    cache,
-    W,
-    rad,
-    brute_times,
+    curve, label, obj, room, light, pd, photo, cam, rays, cache, rad, brute_times
 ) -> None:
-    """One placement at one resolution: the table rows and the error-vs-time points."""
+    """One placement at one resolution: the table rows and the error-vs-time points
+    (``brute_times``: the brute-force pass's seconds by (width, rays), kept across placements)."""
+    mesh, scene, rho_poly, intensity = room.mesh, room.scene, room.rho_poly, room.intensity
+    W = cam.width
     inst = build_instances([obj], cache)
     both = CompositeCaster(scene, inst)
     valid = np.flatnonzero(np.asarray(pd.valid).ravel())

@@ -12,6 +12,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +22,7 @@ import trimesh
 
 import stages.shadow_rays as shadow_rays_module
 from stages.antialias import SubpixelHits, resolve
-from stages.cameras import load_cameras
+from stages.cameras import ViewCamera, load_cameras
 from stages.direct_light import LightSampler, direct_irradiance
 from stages.form_factors import form_factors, stratified_triangle_points
 from stages.goniometric import Goniometric
@@ -34,7 +36,7 @@ from stages.insertion import (
     build_instances,
     insert_objects,
 )
-from stages.mesh_io import load_polygon_mesh
+from stages.mesh_io import PolygonMesh, load_polygon_mesh
 from stages.patches import make_patches
 from stages.pixel_data import load_pixel_data, pixel_data_from_render, save_pixel_data
 from stages.radiosity import solve_radiosity
@@ -76,26 +78,62 @@ def true_light(truth: dict):
     return Goniometric.from_table(gamma, [0.0], rgb), frame
 
 
-@pytest.fixture(scope="module")
-def room(example_room):
-    """The example room's model with the true light and reflectances, its Pixel Data Array
-    and cached radiosity solution, and the sphere to insert."""
-    bundle = example_room / "bundle"
-    truth = json.loads((example_room / "truth.json").read_text())
-    manifest = json.loads((bundle / "scene.json").read_text())
-    cam = load_cameras(bundle / "cameras")["view0"]
-    mesh = load_polygon_mesh(bundle / "geometry" / "scene.obj")
-    scene = RayCaster(mesh.vertices, mesh.faces)
-    gonio, frame = true_light(truth)
-    intensity = lambda d: gonio.intensity_world(d, frame)  # noqa: E731
-    position = np.asarray(truth["light_position"], np.float64)
-    extent = np.asarray(manifest["light"]["extent"], np.float64)
-    rho_poly = np.array([truth["reflectances"][n] for n in mesh.polygon_names])
-    rng = np.random.default_rng(0)
-    light = make_light(intensity, position, extent, 256, rng)
+@dataclasses.dataclass(frozen=True)
+class ExampleRoom:
+    """The example room's model with its TRUE light and reflectances (truth.json), and the
+    bundle's sphere to insert; ``bench/insert.py`` reads it too."""
 
-    # The cached radiosity solution: patches, form factors, direct light, B
-    patches = make_patches(mesh, PATCH_SIZE_M)
+    bundle: Path
+    truth: dict
+    manifest: dict
+    camera: ViewCamera
+    mesh: PolygonMesh
+    scene: RayCaster
+    intensity: Callable[[np.ndarray], np.ndarray]
+    """The true light's RGB intensity toward world directions (N, 3)."""
+    position: np.ndarray
+    extent: np.ndarray
+    rho_poly: np.ndarray
+    """True reflectance (n_polygons, 3) of every polygon."""
+    sphere: InsertedObject
+
+
+def load_example_room(root: Path) -> ExampleRoom:
+    """The model of ``../shared/data/scenes/example-room`` (its ``bundle/`` and ``truth.json``)."""
+    bundle = root / "bundle"
+    truth = json.loads((root / "truth.json").read_text())
+    manifest = json.loads((bundle / "scene.json").read_text())
+    mesh = load_polygon_mesh(bundle / "geometry" / "scene.obj")
+    gonio, frame = true_light(truth)
+    spec = manifest["render"]["objects"][0]
+    sphere = trimesh.load(bundle / spec["mesh"], force="mesh")
+    return ExampleRoom(
+        bundle=bundle,
+        truth=truth,
+        manifest=manifest,
+        camera=load_cameras(bundle / "cameras")["view0"],
+        mesh=mesh,
+        scene=RayCaster(mesh.vertices, mesh.faces),
+        intensity=lambda d: gonio.intensity_world(d, frame),
+        position=np.asarray(truth["light_position"], np.float64),
+        extent=np.asarray(manifest["light"]["extent"], np.float64),
+        rho_poly=np.array([truth["reflectances"][n] for n in mesh.polygon_names]),
+        sphere=InsertedObject(
+            np.asarray(sphere.vertices),
+            np.asarray(sphere.faces),
+            np.asarray(spec["albedo"]),
+            np.asarray(spec["transform"]),
+            "sphere",
+        ),
+    )
+
+
+def room_radiosity(
+    room: ExampleRoom, light: LightModel, patch_size_m: float, rng: np.random.Generator
+) -> SceneRadiosity:
+    """The room's radiosity solution (patches of ``patch_size_m``, their form factors and
+    direct light, B), as an insertion reads it from the cache."""
+    patches = make_patches(room.mesh, patch_size_m)
     tri = patches.vertices[patches.triangles]
     F = form_factors(
         tri, RayCaster(patches.vertices, patches.triangles), rng=rng, normals=patches.normals
@@ -105,17 +143,29 @@ def room(example_room):
         direct_irradiance(
             x.reshape(-1, 3),
             np.repeat(patches.normals, 4, axis=0),
-            intensity,
+            room.intensity,
             light.sampler,
-            scene,
+            room.scene,
             8,
         )
         .E.reshape(len(patches), 4, 3)
         .mean(axis=1)
     )
-    rho = rho_poly[patches.polygon]
+    rho = room.rho_poly[patches.polygon]
     B = solve_radiosity(F, rho, E).B
-    solution = patch_solution(patches, B, F, rho)
+    return SceneRadiosity(patch_solution(patches, B, F, rho), F, E)
+
+
+@pytest.fixture(scope="module")
+def room(example_room):
+    """The example room's model with the true light and reflectances, its Pixel Data Array
+    and cached radiosity solution, and the sphere to insert."""
+    model = load_example_room(example_room)
+    cam, mesh, scene, intensity = model.camera, model.mesh, model.scene, model.intensity
+    position, extent, rho_poly = model.position, model.extent, model.rho_poly
+    rng = np.random.default_rng(0)
+    light = make_light(intensity, position, extent, 256, rng)
+    radiosity = room_radiosity(model, light, PATCH_SIZE_M, rng)
 
     # The Pixel Data Array from the forward renderer
     render = render_view(
@@ -126,7 +176,7 @@ def room(example_room):
         intensity,
         position,
         extent,
-        solution,
+        radiosity.solution,
         rng=rng,
         shadow_rays=4,
         indirect="vertex",
@@ -141,25 +191,16 @@ def room(example_room):
         scene=scene,
         intensity_fn=intensity,
     )
-    spec = manifest["render"]["objects"][0]
-    sphere = trimesh.load(bundle / spec["mesh"], force="mesh")
-    obj = InsertedObject(
-        np.asarray(sphere.vertices),
-        np.asarray(sphere.faces),
-        np.asarray(spec["albedo"]),
-        np.asarray(spec["transform"]),
-        "sphere",
-    )
     return {
         "camera": cam,
         "mesh": mesh,
         "scene": scene,
         "light": light,
         "rho_poly": rho_poly,
-        "radiosity": SceneRadiosity(solution, F, E),
+        "radiosity": radiosity,
         "pixel_data": pixel_data,
-        "object": obj,
-        "photo": read_image(bundle / "photos" / "view0.exr").astype(np.float64),
+        "object": model.sphere,
+        "photo": read_image(model.bundle / "photos" / "view0.exr").astype(np.float64),
         "truth": read_image(example_room / "truth_with_object.exr").astype(np.float64),
         "second": read_image(example_room / "truth_photo_second_seed.exr").astype(np.float64),
     }
