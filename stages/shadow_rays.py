@@ -327,7 +327,9 @@ def direct_change(
         if idx.size:
             rows = idx + sl.start
             if intensity is None:
-                I_c = _intensity_toward(light, np.take(x, rows, axis=0))
+                I_c = intensity_toward(
+                    light.intensity_fn, light.sampler.position, np.take(x, rows, axis=0)
+                )
             else:
                 I_c = np.take(intensity, rows, axis=0).astype(np.float64)
             if I_c.shape != (idx.size, 3) or not np.isfinite(I_c).all():
@@ -364,11 +366,6 @@ def intensity_toward(intensity_fn, position: np.ndarray, x: np.ndarray) -> np.nd
     out = np.zeros((x.shape[0], 3))
     out[away] = np.asarray(intensity_fn(u[away]), dtype=np.float64)
     return out
-
-
-def _intensity_toward(light: LightModel, x: np.ndarray) -> np.ndarray:
-    """The light's intensity (N, 3) toward points x (N, 3) from its centre."""
-    return intensity_toward(light.intensity_fn, light.sampler.position, x)
 
 
 def _weighted_sums(g: np.ndarray, hit: np.ndarray, m: int, w: np.ndarray):
