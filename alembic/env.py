@@ -1,4 +1,4 @@
-"""Alembic environment: the URL comes from the caller (service.db.migrate), ``-x url=...``,
+"""Alembic environment: the URL comes from the caller (relight.service.db.migrate), ``-x url=...``,
 or ``$RELIGHT_DATABASE``; the target metadata is the service's models."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import logging.config
 import os
 
 from alembic import context
-from service.db import Base, make_engine
+from relight.service.db import Base, make_engine
 
 config = context.config
 if config.config_file_name and config.attributes.get("configure_logging", True):

@@ -21,8 +21,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from stages import hdr_merge as hm  # noqa: E402
-from stages import imageio  # noqa: E402
+from relight.capture import hdr_fusion as hm  # noqa: E402
+from relight.core import imageio  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 REPEATS = 2
@@ -161,12 +161,12 @@ def reconstruction_bench() -> None:
     import math
     import tempfile
 
-    import stages.steps  # noqa: F401
-    from pipeline.stage import StageContext, registered_stages
-    from stages.cameras import load_cameras
-    from stages.mesh_io import load_polygon_mesh
-    from stages.steps.capture import ReconstructGeometryParams
-    from stages.steps.capture_recon import run_reconstruct_geometry
+    import relight.dag  # noqa: F401
+    from relight.capture.steps import ReconstructGeometryParams
+    from relight.capture.steps_recon import run_reconstruct_geometry
+    from relight.core.cameras import load_cameras
+    from relight.core.mesh_io import load_polygon_mesh
+    from relight.pipeline.stage import StageContext, registered_stages
     from tests.multiview_scene import (
         distance_scale,
         make_scene,

@@ -9,7 +9,8 @@ Every section is a function printing its own block, so more (a view render) can 
     .venv/bin/python bench/forward.py [--target-size-m 0.25] [--seed 0] [--max-sweeps 2000]
 
 The room is ``/work/shared/data/scenes/example-room`` (``../shared/data`` beside the checkout),
-cut into patches by :mod:`stages.patches`; the light is the scene's truth (a Mitsuba spot),
+cut into patches by :mod:`relight.transport.patch_split`; the light is the scene's truth (a Mitsuba
+spot),
 its reflectances the truth's. Timings are wall seconds on this machine (2 cores, shared).
 """
 
@@ -28,12 +29,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stages.direct_light import LightSampler, direct_irradiance  # noqa: E402
-from stages.form_factors import dense_memory_bytes, form_factors  # noqa: E402
-from stages.mesh_io import load_polygon_mesh  # noqa: E402
-from stages.patches import make_patches  # noqa: E402
-from stages.radiosity import solve_radiosity  # noqa: E402
-from stages.raycast import RayCaster  # noqa: E402
+from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
+from relight.core.sampling import LightSampler  # noqa: E402
+from relight.transport.direct_light import direct_irradiance  # noqa: E402
+from relight.transport.form_factor_sampling import dense_memory_bytes, form_factors  # noqa: E402
+from relight.transport.patch_split import make_patches  # noqa: E402
+from relight.transport.radiosity_solver import solve_radiosity  # noqa: E402
+from relight.transport.raycast import RayCaster  # noqa: E402
 
 ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
 RHOS = (0.5, 0.9, 0.99, 0.999)

@@ -3,9 +3,9 @@
 The example room (``/work/shared/data/scenes/example-room``, a Mitsuba 3 render) is solved once
 with the true light and reflectances (patches, form factors, direct light, radiosity: the
 shared modules), then its view is rendered with several settings of the indirect method,
-gather rays, shadow rays and supersampling (:func:`stages.render_view.render_view`). Each
+gather rays, shadow rays and supersampling (:func:`relight.transport.render_view.render_view`). Each
 render at 320x240 is printed with its wall and CPU seconds and its error against Mitsuba's
-photo (:func:`stages.render_view.image_errors`: per-pixel relative error as a multiple of
+photo (:func:`relight.transport.render_view.image_errors`: per-pixel relative error as a multiple of
 Mitsuba's own noise floor, 8x8 block means, blocks of the directly lit floor); at 1920x1080
 (the camera's intrinsics scaled per axis, the same field of view) only the times, as there is
 no reference. Mitsuba's spot is a point light: rows with the bundle's light box (2 cm) differ
@@ -31,14 +31,14 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from stages.cameras import load_cameras  # noqa: E402
-from stages.form_factors import form_factors  # noqa: E402
-from stages.imageio import read_image  # noqa: E402
-from stages.mesh_io import load_polygon_mesh  # noqa: E402
-from stages.patches import make_patches  # noqa: E402
-from stages.raycast import RayCaster  # noqa: E402
-from stages.render_view import image_errors, render_view  # noqa: E402
-from stages.steps.transport_impl import reflectance_per_patch, solve_forward  # noqa: E402
+from relight.core.cameras import load_cameras  # noqa: E402
+from relight.core.imageio import read_image  # noqa: E402
+from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
+from relight.transport.form_factor_sampling import form_factors  # noqa: E402
+from relight.transport.patch_split import make_patches  # noqa: E402
+from relight.transport.raycast import RayCaster  # noqa: E402
+from relight.transport.render_view import image_errors, render_view  # noqa: E402
+from relight.transport.steps_impl import reflectance_per_patch, solve_forward  # noqa: E402
 
 ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
 HD = (1920, 1080)

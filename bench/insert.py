@@ -34,17 +34,17 @@ sys.path.insert(0, str(ROOT))
 
 from embreex import mesh_construction, rtcore_scene  # noqa: E402
 
-from stages.direct_light import direct_irradiance  # noqa: E402
-from stages.insertion import (  # noqa: E402
+from relight.insertion.differential import (  # noqa: E402
     InsertedObject,
     InsertionSettings,
     build_instances,
     insert_objects,
 )
-from stages.pixel_data import pixel_data_from_render  # noqa: E402
-from stages.raycast import CompositeCaster  # noqa: E402
-from stages.render_view import render_view  # noqa: E402
-from stages.shadow_rays import direct_change, make_light  # noqa: E402
+from relight.insertion.pixel_data_array import pixel_data_from_render  # noqa: E402
+from relight.insertion.shadow_rays import direct_change, make_light  # noqa: E402
+from relight.transport.direct_light import direct_irradiance  # noqa: E402
+from relight.transport.raycast import CompositeCaster  # noqa: E402
+from relight.transport.render_view import render_view  # noqa: E402
 from tests.test_insertion import load_example_room, room_radiosity  # noqa: E402
 
 SCENE = ROOT.parent / "shared" / "data" / "scenes" / "example-room"

@@ -1,4 +1,5 @@
-"""Benchmark: rays/second of :class:`stages.raycast.RayCaster` against bare single-threaded embreex.
+"""Benchmark: rays/second of :class:`relight.transport.raycast.RayCaster` against bare
+single-threaded embreex.
 
 The same rays are cast both ways, side by side in one run (the calls alternate, best of
 ``--repeats``), on the example room (``../shared/data/scenes/example-room``):
@@ -48,9 +49,9 @@ sys.path.insert(0, str(REPO))
 
 from embreex import mesh_construction, rtcore_scene  # noqa: E402
 
-from stages.cameras import load_cameras  # noqa: E402
-from stages.mesh_io import load_polygon_mesh  # noqa: E402
-from stages.raycast import (  # noqa: E402
+from relight.core.cameras import load_cameras  # noqa: E402
+from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
+from relight.transport.raycast import (  # noqa: E402
     CHUNKS_PER_THREAD,
     MAX_CHUNK_RAYS,
     MIN_CHUNK_RAYS,

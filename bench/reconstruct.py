@@ -39,14 +39,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from stages.cameras import load_cameras  # noqa: E402
-from stages.form_factors import form_factors  # noqa: E402
-from stages.imageio import read_image  # noqa: E402
-from stages.inverse_radiosity import free_fraction, light_geometry, reconstruct  # noqa: E402
-from stages.mesh_io import load_polygon_mesh  # noqa: E402
-from stages.patch_radiosity import ViewImage, measure_patch_radiosity  # noqa: E402
-from stages.patches import make_patches  # noqa: E402
-from stages.raycast import RayCaster  # noqa: E402
+from relight.core.cameras import load_cameras  # noqa: E402
+from relight.core.imageio import read_image  # noqa: E402
+from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
+from relight.inverse.inversion import free_fraction, light_geometry, reconstruct  # noqa: E402
+from relight.inverse.patch_measurement import ViewImage, measure_patch_radiosity  # noqa: E402
+from relight.transport.form_factor_sampling import form_factors  # noqa: E402
+from relight.transport.patch_split import make_patches  # noqa: E402
+from relight.transport.raycast import RayCaster  # noqa: E402
 
 SCENE = ROOT.parent / "shared" / "data" / "scenes" / "example-room"
 MIN_SHARE = 0.02  # polygons counted as directly lit: some direct light in their samples
@@ -63,9 +63,9 @@ def spot(truth: dict, dirs: np.ndarray) -> np.ndarray:
 
 def rerender_error(mesh, patches, F, rec, geo, cam, photo, position, extent) -> float:
     """Per-pixel mean relative error of a forward render with the recovered light/materials."""
-    from stages.indirect import patch_solution
-    from stages.radiosity import solve_radiosity
-    from stages.render_view import image_errors, render_view
+    from relight.transport.indirect import patch_solution
+    from relight.transport.radiosity_solver import solve_radiosity
+    from relight.transport.render_view import image_errors, render_view
 
     rho_patch = rec.rho[patches.polygon]
     E = rec.goniometric.intensity_world(geo.direction, rec.luminaire_from_world) * geo.G[:, None]
@@ -101,7 +101,7 @@ def main(sizes: list[float], rerender: bool) -> None:
     ref = {n: np.asarray(v, float) for n, v in truth["reflectances"].items()}
     floor = None
     if rerender:
-        from stages.render_view import image_errors
+        from relight.transport.render_view import image_errors
 
         second = read_image(SCENE / "truth_photo_second_seed.exr", rgb=True)
         floor = image_errors(second, photo).pixel
@@ -188,7 +188,7 @@ def _clean_annotations(light: dict, picked, n_lines: int, truth: np.ndarray) -> 
     puts it (shadow corners), or onto the true shadow edge's image (shadow edges)."""
     import copy
 
-    from stages.light_image_fit import predicted_pixels
+    from relight.light.image_fit import predicted_pixels
 
     corners, edges = predicted_pixels(
         [c.image for c in picked[:n_lines]], [c.image for c in picked[n_lines:]], truth
@@ -205,8 +205,8 @@ def light_main(scene_dir: Path, draws: int) -> None:
     """The light_position stage's steps on one scene, timed, and the annotation Monte Carlo."""
     import copy
 
-    from stages.light_refine import refine_light_position
-    from stages.steps.light_position_impl import (
+    from relight.light.refine import refine_light_position
+    from relight.light.steps_position import (
         _Scene,
         constraint_candidates,
         fit_annotations,

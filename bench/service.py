@@ -32,8 +32,8 @@ import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.executor import InlineExecutor  # noqa: E402
-from pipeline.workflow import render_run  # noqa: E402
+from relight.pipeline.executor import InlineExecutor  # noqa: E402
+from relight.pipeline.workflow import render_run  # noqa: E402
 from tests.test_service_e2e import unimplemented_stages  # noqa: E402
 from tests.test_service_harness import (  # noqa: E402
     Server,

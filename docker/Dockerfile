@@ -18,9 +18,7 @@ WORKDIR /app
 
 # Installed editable: the service finds alembic/ and configs/ next to its sources.
 COPY pyproject.toml README.md alembic.ini ./
-COPY pipeline ./pipeline
-COPY stages ./stages
-COPY service ./service
+COPY relight ./relight
 COPY configs ./configs
 COPY alembic ./alembic
 RUN pip install -e . && mkdir -p /data && chown relight /data

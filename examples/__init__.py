@@ -9,5 +9,5 @@ recover (:mod:`examples.mitsuba_scene`, the CLI). ``examples/demo-room/`` is one
 generated once and kept in the repository for ``make demo``.
 
 This is a development tool, not part of the ``service → pipeline ← stages`` packages: it may
-import Mitsuba (a dev dependency), and it writes images through :mod:`stages.imageio`.
+import Mitsuba (a dev dependency), and it writes images through :mod:`relight.core.imageio`.
 """

@@ -9,7 +9,7 @@ writes, from a :class:`~examples.scene_description.SceneDescription` (see
 file                                content
 ==================================  =========================================================
 ``bundle/scene.json``               manifest, ``shared/spec/scene-bundle.md`` (validated
-                                    against :class:`pipeline.manifest.Manifest`)
+                                    against :class:`relight.pipeline.manifest.Manifest`)
 ``bundle/photos/view0.exr``         Mitsuba's HDR render, linear RGB, half float, zip
 ``bundle/photos/view0_bracket*.png``  LDR brackets (made-up response + noise), with times
 ``bundle/cameras/*.txt``            COLMAP text model: PINHOLE, cam_from_world, no points
@@ -46,8 +46,8 @@ from examples.geometry import pinhole_model, qvec_from_rotation, shadow_annotati
 from examples.presets import PRESETS, preset
 from examples.scene_description import SceneDescription, SceneDescriptionError
 from examples.spot_profile import SpotGeometry, true_intensity
-from pipeline.manifest import Manifest
-from stages.imageio import write_exr, write_png
+from relight.core.imageio import write_exr, write_png
+from relight.pipeline.manifest import Manifest
 
 log = logging.getLogger(__name__)
 

@@ -231,7 +231,7 @@ def render(scene: MultiviewScene, textures: dict[str, np.ndarray], spp: int) -> 
     os.environ.setdefault("DRJIT_LIBLLVM_PATH", LLVM_PATH)
     import mitsuba as mi
 
-    from stages.imageio import write_exr
+    from relight.core.imageio import write_exr
 
     try:
         mi.set_variant("llvm_ad_rgb")
@@ -327,7 +327,7 @@ def make_scene(
 
 def write_blank_view(scene: MultiviewScene, name: str = "blank") -> Path:
     """A uniform grey HDR image of the scene's size: a view no feature matcher can place."""
-    from stages.imageio import write_exr
+    from relight.core.imageio import write_exr
 
     cam = next(iter(scene.cameras.values()))
     path = scene.hdr_dir.parent / "blank" / f"{name}.exr"
@@ -408,10 +408,10 @@ def stage_inputs(root: Path, scene: MultiviewScene, scale: dict | None) -> dict[
 def run_camera_stage(scene: MultiviewScene, scale: dict, root: Path, **params) -> tuple[Path, dict]:
     """Run the ``reconstruct_cameras`` body once into ``root/cameras`` (cached by a stamp with
     its figures); returns the model folder and the figures."""
-    import stages.steps  # noqa: F401  (registers the stages)
-    from pipeline.stage import StageContext, registered_stages
-    from stages.steps.capture import ReconstructCamerasParams
-    from stages.steps.capture_recon import run_reconstruct_cameras
+    import relight.dag  # noqa: F401  (registers the stages)
+    from relight.capture.steps import ReconstructCamerasParams
+    from relight.capture.steps_recon import run_reconstruct_cameras
+    from relight.pipeline.stage import StageContext, registered_stages
 
     stamp = root / "figures.json"
     key = {"scale": scale, "params": params, "scene": str(scene.hdr_dir)}

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.bundle import BundleError, open_bundle
-from pipeline.manifest import Manifest
-from pipeline.workflow import plan_bundle
+from relight.pipeline.bundle import BundleError, open_bundle
+from relight.pipeline.manifest import Manifest
+from relight.pipeline.workflow import plan_bundle
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_BUNDLE = REPO / "examples" / "demo-room" / "bundle"
@@ -44,7 +44,7 @@ def edit_manifest(bundle: Path, edit) -> None:
 
 def validate_cli(bundle: Path) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "service.cli", "validate", str(bundle)],
+        [sys.executable, "-m", "relight.service.cli", "validate", str(bundle)],
         cwd=REPO,
         capture_output=True,
         text=True,

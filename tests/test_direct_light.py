@@ -5,13 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.direct_light import (
-    MIN_DISTANCE_M,
-    DirectLightError,
-    LightSampler,
-    direct_irradiance,
-)
-from stages.raycast import RayCaster
+from relight.core.sampling import LightSampler, SamplingError
+from relight.transport.direct_light import MIN_DISTANCE_M, direct_irradiance
+from relight.transport.raycast import RayCaster
 
 POINT_LIGHT_RTOL = 1e-12
 """A point light has no sampling error: E = I cos / r^2 to rounding."""
@@ -81,7 +77,7 @@ def test_sampler_is_stratified_for_any_count() -> None:
     many = s.samples(16, np.arange(50))
     assert many.shape == (50, 16, 3)
     assert len({tuple(np.round(q.ravel(), 12)) for q in many}) == 50
-    with pytest.raises(DirectLightError, match="65 samples"):
+    with pytest.raises(SamplingError, match="65 samples"):
         s.samples(65, 0)
 
 
@@ -165,15 +161,15 @@ def test_grazing_and_back_facing_light_give_zero() -> None:
 def test_bad_input_is_refused() -> None:
     light = LightSampler([0.0, 0.0, 1.0], [0.1, 0.1, 0.1], 4, 2, np.random.default_rng(9))
     pts, nrm = plane_points(2)
-    with pytest.raises(DirectLightError, match="normals are zero"):
+    with pytest.raises(SamplingError, match="normals are zero"):
         direct_irradiance(pts, np.zeros_like(nrm), constant_intensity, light, None, 4)
-    with pytest.raises(DirectLightError, match="NaN, inf or negative"):
+    with pytest.raises(SamplingError, match="NaN, inf or negative"):
         direct_irradiance(pts, nrm, lambda d: np.full((len(d), 3), np.nan), light, None, 4)
-    with pytest.raises(DirectLightError, match="shape"):
+    with pytest.raises(SamplingError, match="shape"):
         direct_irradiance(pts, nrm, lambda d: np.ones(len(d)), light, None, 4)
-    with pytest.raises(DirectLightError, match="n_samples >= 2"):
+    with pytest.raises(SamplingError, match="n_samples >= 2"):
         direct_irradiance(pts, nrm, constant_intensity, light, None, 1)
-    with pytest.raises(DirectLightError, match="extent"):
+    with pytest.raises(SamplingError, match="extent"):
         LightSampler([0.0, 0.0, 1.0], [0.1, -0.1, 0.1], 4, 2, np.random.default_rng(0))
-    with pytest.raises(DirectLightError, match="position"):
+    with pytest.raises(SamplingError, match="position"):
         LightSampler([0.0, np.nan, 1.0], None, 4, 2, np.random.default_rng(0))

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.executor import InlineExecutor, ProcessPoolExecutor
-from pipeline.store import ArtifactStore
-from pipeline.workflow import render_run, run_bundle
+from relight.pipeline.executor import InlineExecutor, ProcessPoolExecutor
+from relight.pipeline.store import ArtifactStore
+from relight.pipeline.workflow import render_run, run_bundle
 
 PLUGINS = ("tests.toy_stages",)
 REPO = Path(__file__).resolve().parents[1]
@@ -203,7 +203,7 @@ def test_sigkill_while_writing_leaves_only_committed_stages_trusted(tmp_path, ex
     cmd = [
         sys.executable,
         "-m",
-        "service.cli",
+        "relight.service.cli",
         "run",
         str(bundle),
         "--out",

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from stages.form_factors import (
+from relight.transport.form_factor_sampling import (
     FormFactorError,
     dense_memory_bytes,
     form_factors,

@@ -4,7 +4,8 @@ Scenes rendered by Mitsuba 3 (path tracing, 24 bounces, a ``spot`` light whose p
 intensity and position are in ``truth.json``) are rendered here from their bundle with the true
 light and reflectances: patches, form factors, the patch-averaged direct light, the radiosity
 solve and the view render of the shared modules, nothing fitted to the scene. Compared with
-Mitsuba's photo (:func:`stages.render_view.image_errors`; relative error |a - b| / max(b, floor)
+Mitsuba's photo (:func:`relight.transport.render_view.image_errors`; relative error |a - b| /
+max(b, floor)
 over values above 1% of the photo's 99th percentile):
 
 - per pixel: within ``PIXEL_FACTOR`` x Mitsuba's own noise floor, the same measure between the
@@ -27,14 +28,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.cameras import load_cameras
-from stages.form_factors import form_factors
-from stages.imageio import read_image
-from stages.mesh_io import load_polygon_mesh
-from stages.patches import make_patches
-from stages.raycast import RayCaster
-from stages.render_view import image_errors, render_view
-from stages.steps.transport_impl import reflectance_per_patch, solve_forward
+from relight.core.cameras import load_cameras
+from relight.core.imageio import read_image
+from relight.core.mesh_io import load_polygon_mesh
+from relight.transport.form_factor_sampling import form_factors
+from relight.transport.patch_split import make_patches
+from relight.transport.raycast import RayCaster
+from relight.transport.render_view import image_errors, render_view
+from relight.transport.steps_impl import reflectance_per_patch, solve_forward
 
 PIXEL_FACTOR = 1.3  # per-pixel error / Mitsuba's noise floor (issue 3)
 BLOCK_TOL = 0.01  # mean relative error of 8x8 block means (issue 3)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.goniometric import (
+from relight.core.goniometric import (
     Goniometric,
     GoniometricError,
     angles_from_dir,

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from stages import hdr_merge as hm
-from stages import imageio
-from stages.hdr_merge import HdrMergeError
+from relight.capture import hdr_fusion as hm
+from relight.capture.hdr_fusion import HdrMergeError
+from relight.core import imageio
 
 LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
 

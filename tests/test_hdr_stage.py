@@ -8,12 +8,12 @@ import shutil
 
 import numpy as np
 
-from pipeline.bundle import open_bundle
-from pipeline.executor import InlineExecutor, plugin_stages
-from pipeline.runner import DagRunner
-from pipeline.store import ArtifactStore
-from pipeline.workflow import prepare
-from stages.imageio import read_image
+from relight.core.imageio import read_image
+from relight.pipeline.bundle import open_bundle
+from relight.pipeline.executor import InlineExecutor, plugin_stages
+from relight.pipeline.runner import DagRunner
+from relight.pipeline.store import ArtifactStore
+from relight.pipeline.workflow import prepare
 
 LOG_CORRELATION_MIN = 0.99
 MEDIAN_REL_ERROR_MAX = 0.03

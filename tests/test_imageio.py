@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages import imageio
-from stages.imageio import ImageReadError, ImageWriteError
+from relight.core import imageio
+from relight.core.imageio import ImageReadError, ImageWriteError
 
 MEMORIAL = Path("hdr_brackets") / "memorial_debevec"
 SRGB_TOL = 1  # code values: rounding of the closed-form sRGB value
@@ -71,7 +71,7 @@ def test_radiance_file_openimageio_refuses_is_read_after_rewrite(
     path.write_bytes(crowded)
     fixed_only = tmp_path / "fixed.hdr"
     fixed_only.write_bytes(imageio.radiance_header_fixed(crowded))
-    with caplog.at_level("INFO", logger="stages.imageio"):
+    with caplog.at_level("INFO", logger="relight.core.imageio"):
         crowded_pixels = imageio.read_image(path)
     assert "rewriting its Radiance header" in caplog.text, "the fallback path was not taken"
     np.testing.assert_array_equal(crowded_pixels, imageio.read_image(original_path))

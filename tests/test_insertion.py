@@ -20,15 +20,14 @@ import pytest
 import scipy.ndimage as ndi
 import trimesh
 
-import stages.shadow_rays as shadow_rays_module
-from stages.antialias import SubpixelHits, resolve
-from stages.cameras import ViewCamera, load_cameras
-from stages.direct_light import LightSampler, direct_irradiance
-from stages.form_factors import form_factors, stratified_triangle_points
-from stages.goniometric import Goniometric
-from stages.imageio import read_image
-from stages.indirect import patch_solution
-from stages.insertion import (
+import relight.insertion.shadow_rays as shadow_rays_module
+from relight.core.cameras import ViewCamera, load_cameras
+from relight.core.goniometric import Goniometric
+from relight.core.imageio import read_image
+from relight.core.mesh_io import PolygonMesh, load_polygon_mesh
+from relight.core.sampling import LightSampler
+from relight.insertion.antialias import SubpixelHits, resolve
+from relight.insertion.differential import (
     InsertedObject,
     InsertionError,
     InsertionSettings,
@@ -36,13 +35,12 @@ from stages.insertion import (
     build_instances,
     insert_objects,
 )
-from stages.mesh_io import PolygonMesh, load_polygon_mesh
-from stages.patches import make_patches
-from stages.pixel_data import load_pixel_data, pixel_data_from_render, save_pixel_data
-from stages.radiosity import solve_radiosity
-from stages.raycast import CompositeCaster, RayCaster
-from stages.render_view import render_view
-from stages.shadow_rays import (
+from relight.insertion.pixel_data_array import (
+    load_pixel_data,
+    pixel_data_from_render,
+    save_pixel_data,
+)
+from relight.insertion.shadow_rays import (
     LightModel,
     direct_change,
     direct_visibility,
@@ -51,6 +49,13 @@ from stages.shadow_rays import (
     light_sample_index,
     make_light,
 )
+from relight.transport.direct_light import direct_irradiance
+from relight.transport.form_factor_sampling import form_factors, stratified_triangle_points
+from relight.transport.indirect import patch_solution
+from relight.transport.patch_split import make_patches
+from relight.transport.radiosity_solver import solve_radiosity
+from relight.transport.raycast import CompositeCaster, RayCaster
+from relight.transport.render_view import render_view
 
 PATCH_SIZE_M = 1.0  # coarse patches keep the fixture fast; the gathers carry the detail
 RAY_OFFSET_M = 1e-4
@@ -535,12 +540,12 @@ def test_stage_bodies_write_the_render(room, example_room, tmp_path):
     write: the exported render is the library's composite (same seed, same settings)."""
     from types import SimpleNamespace
 
-    import stages.steps.insertion  # noqa: F401 (registers the stages)
-    from pipeline.stage import StageContext, registered_stages
-    from stages.mesh_io import write_polygon_ply
-    from stages.patches import save_patches
-    from stages.steps.insertion_impl import run_insert_objects, run_pixel_data
-    from stages.steps.transport_impl import ForwardSolution, save_radiosity
+    import relight.insertion.steps  # noqa: F401 (registers the stages)
+    from relight.core.mesh_io import write_polygon_ply
+    from relight.insertion.steps_impl import run_insert_objects, run_pixel_data
+    from relight.pipeline.stage import StageContext, registered_stages
+    from relight.transport.patch_split import save_patches
+    from relight.transport.steps_impl import ForwardSolution, save_radiosity
 
     bundle = example_room / "bundle"
     truth = json.loads((example_room / "truth.json").read_text())

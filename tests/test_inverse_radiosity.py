@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.direct_light import LightSampler, direct_irradiance
-from stages.form_factors import form_factors, stratified_triangle_points
-from stages.inverse_radiosity import (
+from relight.core.sampling import LightSampler
+from relight.inverse.definitions import ClampCounter
+from relight.inverse.inversion import (
     InverseOptions,
     InverseRadiosityError,
     eq1_intensity,
@@ -36,10 +36,11 @@ from stages.inverse_radiosity import (
     light_geometry,
     reconstruct,
 )
-from stages.inverse_types import ClampCounter
-from stages.patches import make_patches
-from stages.radiosity import solve_radiosity
-from stages.raycast import RayCaster
+from relight.transport.direct_light import direct_irradiance
+from relight.transport.form_factor_sampling import form_factors, stratified_triangle_points
+from relight.transport.patch_split import make_patches
+from relight.transport.radiosity_solver import solve_radiosity
+from relight.transport.raycast import RayCaster
 from tests.test_patch_radiosity import room_mesh
 
 logger = logging.getLogger(__name__)
@@ -315,10 +316,10 @@ def test_unseen_polygons_are_flagged_and_filled(room):
 
 
 def mitsuba_inputs(root: Path, patch_m: float, rng, samples_near: int = 64):
-    from stages.cameras import load_cameras
-    from stages.imageio import read_image
-    from stages.mesh_io import load_polygon_mesh
-    from stages.patch_radiosity import ViewImage, measure_patch_radiosity
+    from relight.core.cameras import load_cameras
+    from relight.core.imageio import read_image
+    from relight.core.mesh_io import load_polygon_mesh
+    from relight.inverse.patch_measurement import ViewImage, measure_patch_radiosity
 
     mesh = load_polygon_mesh(root / "bundle/geometry/scene.obj")
     cam = load_cameras(root / "bundle/cameras")["view0"]
@@ -482,12 +483,12 @@ def test_mitsuba_small_room_rendered_here(small_room: Path):
 
 
 def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
-    from pipeline.stage import StageContext, registered_stages
-    from stages.mesh_io import write_polygon_ply
-    from stages.patch_radiosity import save_patch_radiosity
-    from stages.patches import save_patches
-    from stages.photometry_ies import read_ies
-    from stages.steps import light_impl
+    from relight.core.artifacts import light as light_impl
+    from relight.core.mesh_io import write_polygon_ply
+    from relight.core.photometry_ies import read_ies
+    from relight.inverse.patch_measurement import save_patch_radiosity
+    from relight.pipeline.stage import StageContext, registered_stages
+    from relight.transport.patch_split import save_patches
 
     truth = json.loads((example_room / "truth.json").read_text())
     rng = np.random.default_rng(0)

@@ -14,7 +14,7 @@ import logging
 import numpy as np
 import pytest
 
-from stages.light_fit import (
+from relight.light.shadow_fit import (
     LightFit,
     LightFitError,
     PositionPrior,
@@ -658,7 +658,7 @@ covariance, less by the s0² >= 1 floor (9 dof), ±0.4 of Monte Carlo spread."""
 
 def image_camera():
     """A 320 x 240 pinhole at (0.5, 0.3, 1.4) looking at the box (as in the example room)."""
-    from stages.cameras import ViewCamera
+    from relight.core.cameras import ViewCamera
 
     centre, target = np.array([0.5, 0.3, 1.4]), np.array([2.2, 2.6, 0.3])
     z = (target - centre) / np.linalg.norm(target - centre)
@@ -677,7 +677,7 @@ def image_annotations(cam, noise_px: float, rng):
     """Shadow corners of the box's four top corners and shadow edges of two top edges (two
     pixels each) on the floor, as (ImageShadowLine list, ImageShadowPlane list) and as the
     3D constraints the stage makes of the same pixels (sigma: noise × depth / f / cos)."""
-    from stages.light_image_fit import ImageShadowLine, ImageShadowPlane
+    from relight.light.image_fit import ImageShadowLine, ImageShadowPlane
 
     lo, hi = IMAGE_BOX
     top = [np.array([x, y, hi[2]]) for x, y in ((lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]),
@@ -707,7 +707,7 @@ def image_annotations(cam, noise_px: float, rng):
 
 
 def test_image_fit_is_exact_without_noise():
-    from stages.light_image_fit import fit_in_image
+    from relight.light.image_fit import fit_in_image
 
     cam = image_camera()
     lines, planes, _, _ = image_annotations(cam, 0.0, np.random.default_rng(0))
@@ -721,7 +721,7 @@ def test_image_fit_is_exact_without_noise():
 
 def test_image_fit_beats_the_3d_fit_and_its_covariance_is_honest():
     # Both fits of the same noisy pixels; the image fit weighs each pixel by its sensitivity
-    from stages.light_image_fit import fit_in_image
+    from relight.light.image_fit import fit_in_image
 
     cam, rng = image_camera(), np.random.default_rng(5)
     err_3d, err_img, mahal = [], [], []
@@ -741,7 +741,7 @@ def test_image_fit_beats_the_3d_fit_and_its_covariance_is_honest():
 
 
 def test_image_fit_bad_input_is_a_clear_error():
-    from stages.light_image_fit import ImageFitError, fit_in_image
+    from relight.light.image_fit import ImageFitError, fit_in_image
 
     cam = image_camera()
     lines, planes, _, _ = image_annotations(cam, 0.0, np.random.default_rng(0))
@@ -761,7 +761,7 @@ def test_image_fit_bad_input_is_a_clear_error():
 
 
 def test_image_fit_names_a_wrong_annotation():
-    from stages.light_image_fit import ImageShadowLine, fit_in_image
+    from relight.light.image_fit import ImageShadowLine, fit_in_image
 
     cam = image_camera()
     lines, planes, _, _ = image_annotations(cam, 0.0, np.random.default_rng(0))

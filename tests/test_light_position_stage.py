@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.bundle import open_bundle
-from pipeline.executor import InlineExecutor, plugin_stages
-from pipeline.runner import DagRunner
-from pipeline.store import ArtifactStore
-from pipeline.workflow import prepare
+from relight.pipeline.bundle import open_bundle
+from relight.pipeline.executor import InlineExecutor, plugin_stages
+from relight.pipeline.runner import DagRunner
+from relight.pipeline.store import ArtifactStore
+from relight.pipeline.workflow import prepare
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO = REPO / "examples" / "demo-room"

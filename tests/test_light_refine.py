@@ -16,17 +16,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.cameras import load_cameras
-from stages.imageio import read_image
-from stages.light_refine import (
+from relight.core.cameras import load_cameras
+from relight.core.imageio import read_image
+from relight.core.mesh_io import PolygonMesh, load_polygon_mesh
+from relight.light.refine import (
     LightRefineError,
     LightRefinement,
     RefineOptions,
     refine_light_position,
 )
-from stages.light_visibility import lit_fraction, visible
-from stages.mesh_io import PolygonMesh, load_polygon_mesh
-from stages.raycast import RayCaster, offset_origins
+from relight.light.visibility import lit_fraction, visible
+from relight.transport.raycast import RayCaster, offset_origins
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 POSITION_TOL_M = 0.02
@@ -51,7 +51,7 @@ shadow of a mesh vertex (measured 0.023; unsplit such a pixel can be off by 0.2)
 
 def _scene(root: Path):
     """Cameras, mesh, caster, views, annotation windows, the annotation fit and the truth."""
-    from stages.steps.light_position_impl import _Scene, constraint_candidates, fit_annotations
+    from relight.light.steps_position import _Scene, constraint_candidates, fit_annotations
 
     bundle = root / "bundle"
     spec = json.loads((bundle / "scene.json").read_text())
@@ -133,7 +133,7 @@ def test_example_room_shadows_do_not_move_along_the_corner_line(example: dict) -
     # through corner (2.5, 2.4, 0.5) (the top edge x = 2.5, and the face y = 2.4 edge-on to
     # the light); the corners whose shadows would move (2.5, 2.9, 0.5), (2.0, 2.9, 0.5) cast
     # them behind the box. A light 10 cm along the corner line lights no pixel differently.
-    from stages.light_visibility import CORNERS, surface_hits
+    from relight.light.visibility import CORNERS, surface_hits
 
     cam = example["views"][0][0]
     mesh, caster, truth = example["mesh"], example["caster"], example["truth"]

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from stages.mesh_io import (
+from relight.core.mesh_io import (
     MeshFormatError,
     PolygonMesh,
     load_polygon_mesh,

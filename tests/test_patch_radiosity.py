@@ -15,18 +15,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.cameras import ViewCamera, load_cameras
-from stages.imageio import read_image
-from stages.mesh_io import PolygonMesh, load_polygon_mesh
-from stages.patch_radiosity import (
+from relight.core.cameras import ViewCamera, load_cameras
+from relight.core.imageio import read_image
+from relight.core.mesh_io import PolygonMesh, load_polygon_mesh
+from relight.inverse.patch_measurement import (
     PatchRadiosityError,
     ViewImage,
     load_patch_radiosity,
     measure_patch_radiosity,
     save_patch_radiosity,
 )
-from stages.patches import make_patches
-from stages.raycast import RayCaster
+from relight.transport.patch_split import make_patches
+from relight.transport.raycast import RayCaster
 
 logger = logging.getLogger(__name__)
 

@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stages.mesh_io import PolygonMesh, load_polygon_mesh
-from stages.patches import (
+from relight.core.mesh_io import PolygonMesh, load_polygon_mesh
+from relight.transport.patch_split import (
     PatchError,
     Patches,
     interpolate_at,
@@ -18,7 +18,7 @@ from stages.patches import (
     save_patches,
     vertex_radiosity,
 )
-from stages.raycast import RayCaster
+from relight.transport.raycast import RayCaster
 
 AREA_RTOL = 1e-12  # per-polygon area: the grid cut is exact up to rounding
 EDGE_RTOL = 1e-9  # patch edges may exceed the target by rounding only

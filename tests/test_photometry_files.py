@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from stages.goniometric import Goniometric, PhotometricTable, dir_from_angles
-from stages.photometry_ies import IESFormatError, parse_ies, read_ies, write_ies
-from stages.photometry_ldt import LDTFormatError, parse_ldt, read_ldt, write_ldt
+from relight.core.goniometric import Goniometric, PhotometricTable, dir_from_angles
+from relight.core.photometry_ies import IESFormatError, parse_ies, read_ies, write_ies
+from relight.core.photometry_ldt import LDTFormatError, parse_ldt, read_ldt, write_ldt
 
 PHOT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "photometry"
 LUMENS_TOL = 0.005  # relative: the brief's 0.5 % against the listed reference lumens

@@ -9,12 +9,12 @@ import shutil
 
 import numpy as np
 
-from pipeline.bundle import open_bundle
-from pipeline.executor import InlineExecutor, plugin_stages
-from pipeline.runner import DagRunner
-from pipeline.store import ArtifactStore
-from pipeline.workflow import plan_bundle, prepare
-from stages.mesh_io import load_polygon_mesh
+from relight.core.mesh_io import load_polygon_mesh
+from relight.pipeline.bundle import open_bundle
+from relight.pipeline.executor import InlineExecutor, plugin_stages
+from relight.pipeline.runner import DagRunner
+from relight.pipeline.store import ArtifactStore
+from relight.pipeline.workflow import plan_bundle, prepare
 from tests.multiview_scene import distance_scale, make_scene
 
 DISTANCE_PIXELS = [[60.0, 100.0], [240.0, 340.0]]

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stages.form_factors import form_factors
-from stages.radiosity import (
+from relight.transport.form_factor_sampling import form_factors
+from relight.transport.radiosity_solver import (
     RadiosityInputError,
     RadiositySolverError,
     solve_radiosity,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from stages import raycast
-from stages.raycast import (
+from relight.transport import raycast
+from relight.transport.raycast import (
     PARALLEL_MIN_RAYS,
     CompositeCaster,
     Hits,
@@ -16,7 +16,7 @@ from stages.raycast import (
     RayCastError,
     offset_origins,
 )
-from stages.raycast_numpy import NumpyRayCaster
+from relight.transport.raycast_numpy import NumpyRayCaster
 
 EDGE_TOL = 1e-4  # barycentric margin (~metres for ~1 m triangles) where casters may disagree
 T_TOL = 1e-4  # metres: float32 Embree vs float64 NumPy distance

@@ -12,17 +12,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.stage import StageContext, StageFailure, registered_stages
-from stages.cameras import ViewCamera, load_cameras
-from stages.markers import (
-    ScaleError,
-    aruco_dictionary,
-    detect_markers,
-    find_markers,
-    scale_from_markers,
-    surface_point_from_pixel,
-)
-from stages.reconstruct_cameras import (
+from relight.capture.camera_reconstruction import (
     ReconstructionError,
     SfmOptions,
     feature_image,
@@ -33,6 +23,16 @@ from stages.reconstruct_cameras import (
     view_cameras,
     write_feature_images,
 )
+from relight.capture.markers import (
+    ScaleError,
+    aruco_dictionary,
+    detect_markers,
+    find_markers,
+    scale_from_markers,
+    surface_point_from_pixel,
+)
+from relight.core.cameras import ViewCamera, load_cameras
+from relight.pipeline.stage import StageContext, StageFailure, registered_stages
 from tests.multiview_scene import (
     distance_scale,
     make_scene,
@@ -72,7 +72,7 @@ def staged(scene, tmp_path_factory):
 def with_blank(scene, tmp_path_factory):
     """Structure from motion on the 8 views, a blank view and an extra photo of pure noise
     (an 8-bit PNG), with the pure functions the stage calls."""
-    from stages.imageio import write_png
+    from relight.core.imageio import write_png
 
     root = tmp_path_factory.mktemp("sfm_blank")
     views = {v: scene.hdr_dir / f"{v}.exr" for v in scene.views}
@@ -123,7 +123,7 @@ def test_distance_gives_metric_scale_and_floor_gives_up(scene, staged):
 
 
 def test_blank_view_is_reported_by_name(scene, with_blank):
-    from stages.steps.capture_recon import require_registered
+    from relight.capture.steps_recon import require_registered
 
     print(f"\nunregistered: {with_blank.unregistered}")
     assert sorted(with_blank.registered) == sorted(scene.views)
@@ -136,7 +136,7 @@ def test_blank_view_is_reported_by_name(scene, with_blank):
 
 
 def test_too_few_registered_images_is_an_error(tmp_path):
-    from stages.imageio import write_png
+    from relight.core.imageio import write_png
 
     rng = np.random.default_rng(1)
     views = {}
@@ -149,7 +149,7 @@ def test_too_few_registered_images_is_an_error(tmp_path):
 
 
 def test_aruco_markers_give_metric_scale(scene, with_blank, tmp_path):
-    from stages.imageio import read_image
+    from relight.core.imageio import read_image
 
     dictionary = aruco_dictionary("DICT_4X4_50")
     detections = {
@@ -179,8 +179,8 @@ def test_aruco_markers_give_metric_scale(scene, with_blank, tmp_path):
 
 
 def _camera_ctx(scene, root, scale):
-    import stages.steps  # noqa: F401
-    from stages.steps.capture import ReconstructCamerasParams
+    import relight.dag  # noqa: F401
+    from relight.capture.steps import ReconstructCamerasParams
 
     inputs = stage_inputs(root, scene, scale)
     (root / "out").mkdir()
@@ -201,7 +201,7 @@ def _camera_ctx(scene, root, scale):
     ],
 )
 def test_bad_scale_is_refused_first(scene, tmp_path, scale, message):
-    from stages.steps.capture_recon import run_reconstruct_cameras
+    from relight.capture.steps_recon import run_reconstruct_cameras
 
     with pytest.raises(StageFailure, match=message):
         run_reconstruct_cameras(_camera_ctx(scene, tmp_path, scale))

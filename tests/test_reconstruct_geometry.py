@@ -12,14 +12,14 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.stage import StageContext, StageFailure, registered_stages
-from stages.cameras import load_cameras
-from stages.mesh_io import load_polygon_mesh
-from stages.reconstruct_geometry import (
+from relight.capture.room_geometry import (
     GeometryError,
     reconstruct_polygons,
     segment_planes,
 )
+from relight.core.cameras import load_cameras
+from relight.core.mesh_io import load_polygon_mesh
+from relight.pipeline.stage import StageContext, StageFailure, registered_stages
 from tests.multiview_scene import (
     distance_scale,
     make_scene,
@@ -42,9 +42,9 @@ def scene(tmp_path_factory):
 
 
 def _run_geometry(scene, cameras, root, **params):
-    import stages.steps  # noqa: F401
-    from stages.steps.capture import ReconstructGeometryParams
-    from stages.steps.capture_recon import run_reconstruct_geometry
+    import relight.dag  # noqa: F401
+    from relight.capture.steps import ReconstructGeometryParams
+    from relight.capture.steps_recon import run_reconstruct_geometry
 
     inputs = stage_inputs(root, scene, None)
     inputs = {"hdr": inputs["hdr"], "views": inputs["views"], "cameras": cameras}

@@ -15,20 +15,20 @@ import math
 import numpy as np
 import pytest
 
-from stages.cameras import ViewCamera
-from stages.form_factors import form_factors
-from stages.indirect import (
+from relight.core.cameras import ViewCamera
+from relight.core.mesh_io import PolygonMesh
+from relight.transport.form_factor_sampling import form_factors
+from relight.transport.indirect import (
     GatherLight,
     IndirectError,
     PatchSolution,
     gather_indirect,
     patch_solution,
 )
-from stages.mesh_io import PolygonMesh
-from stages.patches import make_patches
-from stages.radiosity import solve_radiosity
-from stages.raycast import RayCaster
-from stages.render_view import (
+from relight.transport.patch_split import make_patches
+from relight.transport.radiosity_solver import solve_radiosity
+from relight.transport.raycast import RayCaster
+from relight.transport.render_view import (
     DirectModel,
     DirectResult,
     RenderError,
@@ -466,13 +466,13 @@ def test_radiosity_and_rerender_stage_bodies(box_solution, tmp_path):
     import json
     from types import SimpleNamespace
 
-    import stages.steps  # noqa: F401
-    from pipeline.stage import StageContext, registered_stages
-    from stages.goniometric import Goniometric
-    from stages.imageio import read_image, write_exr
-    from stages.mesh_io import write_polygon_ply
-    from stages.patches import save_patches
-    from stages.steps.transport_impl import load_radiosity, run_radiosity, run_rerender_check
+    import relight.dag  # noqa: F401
+    from relight.core.goniometric import Goniometric
+    from relight.core.imageio import read_image, write_exr
+    from relight.core.mesh_io import write_polygon_ply
+    from relight.pipeline.stage import StageContext, registered_stages
+    from relight.transport.patch_split import save_patches
+    from relight.transport.steps_impl import load_radiosity, run_radiosity, run_rerender_check
 
     mesh, sol, ff = box_solution
     rho = {name: [0.3 + 0.1 * k, 0.5, 0.4] for k, name in enumerate(mesh.polygon_names)}
@@ -577,7 +577,7 @@ def test_radiosity_and_rerender_stage_bodies(box_solution, tmp_path):
 
 def test_inserted_object_is_shaded_with_its_albedo_and_normals(box_solution):
     """A CompositeCaster's object: its own albedo, world normals, and gathered scene light."""
-    from stages.raycast import CompositeCaster, ObjectInstance
+    from relight.transport.raycast import CompositeCaster, ObjectInstance
 
     mesh, sol, ff = box_solution
     cube = box_mesh(1.0)

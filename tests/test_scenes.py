@@ -27,7 +27,7 @@ from examples.geometry import (
 from examples.mitsuba_scene import generate_scene, true_intensity
 from examples.presets import PRESETS, asym_room, preset, small_room
 from examples.scene_description import Quad, SceneDescriptionError, SpotLight
-from pipeline.manifest import Manifest
+from relight.pipeline.manifest import Manifest
 from tests.scenes import REPO_ROOT, render_scene
 
 pytest.importorskip("mitsuba")
@@ -165,7 +165,7 @@ def test_shipped_demo_bundle_is_valid_and_small() -> None:
     assert missing == []
     size = sum(p.stat().st_size for p in DEMO_BUNDLE.rglob("*") if p.is_file())
     assert size < 2_000_000
-    from pipeline.bundle import open_bundle
+    from relight.pipeline.bundle import open_bundle
 
     open_bundle(DEMO_BUNDLE, deep=True)  # the project's own file-level checks accept it
     truth = json.loads((DEMO_BUNDLE.parent / "truth.json").read_text())
@@ -174,7 +174,7 @@ def test_shipped_demo_bundle_is_valid_and_small() -> None:
 
 
 def test_brackets_carry_their_exposure_times(small: Path) -> None:
-    from stages.imageio import exposure_time_from_metadata, read_ldr_u8
+    from relight.core.imageio import exposure_time_from_metadata, read_ldr_u8
 
     manifest = json.loads((small / "bundle" / "scene.json").read_text())
     exposures = manifest["views"][0]["exposures"]
@@ -199,7 +199,7 @@ def test_render_scene_caches_by_parameters(small: Path, tmp_path: Path) -> None:
 
 
 def test_generation_is_deterministic(tmp_path: Path) -> None:
-    from stages.imageio import read_image
+    from relight.core.imageio import read_image
 
     first = render_scene("small-room", spp=2, max_depth=3)  # the same as the preset test's
     again = generate_scene(

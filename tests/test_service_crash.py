@@ -16,7 +16,7 @@ import time
 import httpx
 import pytest
 
-from pipeline.store import ArtifactStore
+from relight.pipeline.store import ArtifactStore
 from tests.test_service_harness import Server, statuses, submit, toy_zip, wait_job
 
 pytestmark = pytest.mark.timeout(400)

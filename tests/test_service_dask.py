@@ -10,10 +10,10 @@ from types import SimpleNamespace
 
 import pytest
 
-from pipeline.dask_executor import DaskExecutor, DaskTaskCancelled
-from pipeline.executor import StageTask
-from pipeline.stage import StageFailure
-from pipeline.workflow import run_bundle
+from relight.pipeline.dask_executor import DaskExecutor, DaskTaskCancelled
+from relight.pipeline.executor import StageTask
+from relight.pipeline.stage import StageFailure
+from relight.pipeline.workflow import run_bundle
 from tests import test_service_harness as harness
 from tests.test_engine import statuses, write_toy_bundle
 
@@ -45,7 +45,7 @@ def test_the_toy_dag_runs_and_caches_on_dask(tmp_path, executor):
 
 
 def test_futures_work_with_concurrent_wait_and_can_be_cancelled(tmp_path, executor):
-    from pipeline.store import ArtifactStore
+    from relight.pipeline.store import ArtifactStore
 
     store = ArtifactStore(tmp_path / "store")
     views = store.put_files({"views.json": b'{"views": [{"name": "v"}]}'})

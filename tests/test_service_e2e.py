@@ -13,7 +13,7 @@ import json
 
 import pytest
 
-from pipeline.executor import plugin_stages
+from relight.pipeline.executor import plugin_stages
 from tests.test_service_harness import Server, statuses, wait_job, wait_render, zip_dir
 
 pytestmark = pytest.mark.timeout(1800)
@@ -24,7 +24,7 @@ def unimplemented_stages() -> list[str]:
     """Stages of the real DAG whose body still raises NotImplementedError."""
     return sorted(
         name
-        for name, spec in plugin_stages(("stages",)).items()
+        for name, spec in plugin_stages(("relight.dag",)).items()
         if "raise NotImplementedError" in inspect.getsource(spec.body)
     )
 
@@ -35,7 +35,7 @@ def test_real_bundle_upload_poll_download_and_two_rerenders(example_room, tmp_pa
         pytest.skip(f"stages not implemented yet: {', '.join(missing)}")
     bundle_dir = example_room / "bundle"
     manifest = json.loads((bundle_dir / "scene.json").read_text())
-    server = Server(tmp_path / "data", env={"RELIGHT_PLUGINS": "stages"}).start()
+    server = Server(tmp_path / "data", env={"RELIGHT_PLUGINS": "relight.dag"}).start()
     try:
         client = server.client(timeout=120)
         response = client.post(

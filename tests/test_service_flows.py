@@ -15,9 +15,9 @@ from argparse import Namespace
 import httpx
 import pytest
 
-from service.server import create_key_for
-from service.settings import settings_from
-from service.webhooks import SIGNATURE_HEADER, verify_signature
+from relight.service.server import create_key_for
+from relight.service.settings import settings_from
+from relight.service.webhooks import SIGNATURE_HEADER, verify_signature
 from tests import test_service_harness as harness
 from tests.test_service_harness import Server, free_port, submit, toy_zip, wait_job
 

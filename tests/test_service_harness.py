@@ -77,7 +77,7 @@ class Server:
         return env
 
     def start(self, timeout: float = 60) -> Server:
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1"]
+        cmd = [sys.executable, "-m", "relight.service.cli", "serve", "--host", "127.0.0.1"]
         cmd += ["--port", str(self.port), "--data", str(self.data), "--executor", self.executor]
         if self.database:
             cmd += ["--database", self.database]

@@ -23,7 +23,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.webhooks import WebhookUrlError, check_url
+from relight.service.webhooks import WebhookUrlError, check_url
 from tests.test_engine import write_toy_bundle
 from tests.test_service_harness import Server, submit, toy_zip, wait_job, zip_dir
 

@@ -14,7 +14,7 @@ import signal
 
 from pydantic import Field
 
-from pipeline.stage import StageContext, StageParams, stage
+from relight.pipeline.stage import StageContext, StageParams, stage
 
 
 class ToyCrashParams(StageParams):

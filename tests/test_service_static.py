@@ -20,14 +20,14 @@ import pytest
 import yaml
 from sqlalchemy import create_engine
 
-from service import db as db_mod
-from service.auth import KeyVerifier, create_key, revoke_key, store_key
-from service.db import Base, Database, migrate
-from service.imagehdr import image_sizes
-from service.limits import json_depth
-from service.server import openapi_document
-from service.settings import settings_from
-from service.webhooks import backoff_seconds, sign, verify_signature
+from relight.service import db as db_mod
+from relight.service.auth import KeyVerifier, create_key, revoke_key, store_key
+from relight.service.db import Base, Database, migrate
+from relight.service.imagehdr import image_sizes
+from relight.service.limits import json_depth
+from relight.service.server import openapi_document
+from relight.service.settings import settings_from
+from relight.service.webhooks import backoff_seconds, sign, verify_signature
 from tests import test_service_harness as harness
 
 REPO = Path(__file__).resolve().parents[1]
@@ -81,7 +81,7 @@ def test_migrations_build_the_models_schema_on_postgresql(postgres_admin):
 
 
 def _cli(command: list[str]):
-    from service.cli import build_parser
+    from relight.service.cli import build_parser
 
     return build_parser().parse_args(command[1:])
 

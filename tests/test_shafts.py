@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from stages.cameras import load_cameras
-from stages.mesh_io import load_polygon_mesh
-from stages.raycast import RayCaster, offset_origins
-from stages.shafts import (
+from relight.core.cameras import load_cameras
+from relight.core.mesh_io import load_polygon_mesh
+from relight.insertion.shafts import (
     ShaftError,
     boxes_outside,
     build_hierarchy,
@@ -23,6 +22,7 @@ from stages.shafts import (
     scene_free_pixels,
     triangles_outside,
 )
+from relight.transport.raycast import RayCaster, offset_origins
 
 RAY_OFFSET_M = 1e-4  # shadow-ray origins leave the surface by this much
 MAX_CANDIDATE_RATIO = 2.0  # candidates / truly affected pixels, summed over placements

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from pydantic import Field
 
-from pipeline.stage import SceneFacts, StageContext, StageParams, stage
+from relight.pipeline.stage import SceneFacts, StageContext, StageParams, stage
 
 
 class ToyAParams(StageParams):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from stages.raycast import RayCaster
+from relight.transport.raycast import RayCaster
 
 
 def grid_square(n: int, origin, du, dv) -> np.ndarray:

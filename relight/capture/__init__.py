@@ -1,0 +1,2 @@
+"""From photographs to a scene: HDR merge (Debevec-Malik), cameras by COLMAP, geometry, metric
+scale."""

@@ -1,0 +1,162 @@
+"""The ``light`` and ``materials`` artifacts that ``inverse_radiosity`` writes
+(Grosch, Müller, Kresse 2003, sections 2.2-2.3) and the forward stages read.
+
+================================  ===========================================================
+``light/light.json``              the spec's ``light.json`` (position, fit, samples, frame) plus
+                                  ``extent``, per-sample ``stderr`` and ``patch``, ``summary``
+``light/light.ies``               the goniometric, LM-63-2019 type C, luminance Y in the frame
+``light/goniometric.npz``         the RGB table (``gamma_deg``, ``phi_deg``, ``rgb``,
+                                  ``nearest_sample_deg``, ``coverage_deg``), ``frame``
+                                  (``luminaire_from_world``), ``position``, ``extent``: reload
+                                  with :func:`load_light`
+``materials/materials.json``      ``{polygon: [r, g, b]}`` for every polygon (assumed values for
+                                  the unseen) plus ``uncertain: {polygon: reason}``
+``materials/materials_errors.json``  per polygon: status, standard error, direct share
+================================  ===========================================================
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from relight.core.artifacts.json_files import read_json
+from relight.core.goniometric import Goniometric
+from relight.core.light import Light
+from relight.core.photometry_ies import write_ies
+from relight.pipeline.stage import StageFailure
+
+
+def position_uncertainty(light_pos: dict) -> dict | None:
+    """The final light position's error as ``light.json`` reports it (None if given).
+
+    ``std_m`` and ``covariance_m2`` (world axes, metres) of the answer the light_position
+    stage settled on, ``source`` (``fit`` or ``fit+photometric``) and, after the photometric
+    refinement, how many of the three directions the shadows determined.
+    """
+    if light_pos.get("std_m") is None:
+        return None
+    refinement = light_pos.get("refinement") or {}
+    out = {
+        "std_m": light_pos["std_m"],
+        "covariance_m2": light_pos.get("covariance_m2"),
+        "source": light_pos.get("source"),
+    }
+    if "determined_directions" in refinement:
+        out["determined_directions"] = refinement["determined_directions"]
+    return out
+
+
+def write_light(
+    out: Path,
+    rec,
+    patches,
+    position,
+    extent,
+    fit: dict | None,
+    uncertainty: dict | None = None,
+) -> None:
+    """``light.json``, ``light.ies`` and ``goniometric.npz`` of a reconstruction."""
+
+    out = Path(out)
+    g = rec.goniometric
+    names = patches.polygon_names
+    samples = [
+        {
+            "direction": [float(v) for v in d],
+            "intensity": [float(v) for v in i],
+            "polygon": names[int(patches.polygon[p])],
+            "stderr": [float(v) for v in e],
+            "patch": int(p),
+        }
+        for d, i, e, p in zip(
+            rec.sample_direction,
+            rec.sample_intensity,
+            rec.sample_stderr,
+            rec.sample_patch,
+            strict=True,
+        )
+    ]
+    fit_json = None
+    if fit is not None:
+        fit_json = {k: fit[k] for k in ("rms_distance_m", "condition_number", "lines", "planes")}
+        fit_json.update({k: v for k, v in fit.items() if k not in fit_json})
+    doc = {
+        "position": [float(v) for v in position],
+        "position_uncertainty": uncertainty,
+        "extent": None if extent is None else [float(v) for v in extent],
+        "fit": fit_json,
+        "samples": samples,
+        "frame": [[float(v) for v in row] for row in rec.luminaire_from_world],
+        "summary": {
+            "units": "photo radiance x m^2 per RGB channel",
+            "goniometric_fit_rms_relative": float(g.fit.rms_relative),
+            "goniometric_max_relative": float(g.fit.max_relative),
+            "covered_solid_angle_sr": float(g.fit.covered_solid_angle_sr),
+            "coverage_deg": float(g.coverage_deg),
+            "flux": [float(v) for v in g.flux().value],
+            "clamped": rec.clamped,
+            "joint_roughness": float(rec.roughness),
+        },
+    }
+    (out / "light.json").write_text(json.dumps(doc, indent=1))
+    write_ies(g, out / "light.ies", keywords={"LUMINAIRE": "reconstructed by inverse radiosity"})
+    np.savez(
+        out / "goniometric.npz",
+        gamma_deg=g.gamma_deg,
+        phi_deg=g.phi_deg,
+        rgb=g.rgb,
+        nearest_sample_deg=g.nearest_sample_deg,
+        coverage_deg=np.float64(g.coverage_deg),
+        frame=rec.luminaire_from_world,
+        position=np.asarray(position, np.float64),
+        extent=np.zeros(3) if extent is None else np.asarray(extent, np.float64),
+    )
+
+
+def write_materials(out: Path, rec, polygon_names) -> None:
+    """``materials.json`` (every polygon + ``uncertain``) and ``materials_errors.json``."""
+    out = Path(out)
+    doc = {n: [float(v) for v in rec.rho[k]] for k, n in enumerate(polygon_names)}
+    doc["uncertain"] = dict(rec.uncertain)
+    (out / "materials.json").write_text(json.dumps(doc, indent=1))
+    errors = {
+        n: {
+            "status": rec.status[k],
+            "stderr": [float(v) if np.isfinite(v) else None for v in rec.rho_stderr[k]],
+            "propagation": [float(v) for v in rec.propagation_rho[k]],
+            "direct_share": float(rec.direct_share[k]),
+        }
+        for k, n in enumerate(polygon_names)
+    }
+    (out / "materials_errors.json").write_text(json.dumps(errors, indent=1))
+
+
+def load_light(tree: Path) -> Light:
+    """The ``light`` artifact written by ``inverse_radiosity``: a :class:`Light`
+    (no sampler yet)."""
+
+    path = Path(tree) / "goniometric.npz"
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            gonio = Goniometric.from_table(
+                d["gamma_deg"],
+                d["phi_deg"],
+                d["rgb"],
+                nearest_sample_deg=d["nearest_sample_deg"],
+                coverage_deg=float(d["coverage_deg"]),
+            )
+            return Light(d["position"], d["extent"], gonio, d["frame"])
+    except (OSError, KeyError, ValueError) as exc:
+        raise StageFailure(f"light: cannot read {path.name}: {exc}") from None
+
+
+def load_materials(tree: Path, polygon_names) -> np.ndarray:
+    """Reflectance (K, 3) per polygon of ``polygon_names`` from a ``materials`` artifact."""
+    doc = read_json(Path(tree) / "materials.json", "materials")
+    missing = [n for n in polygon_names if n not in doc]
+    if missing:
+        raise StageFailure(f"materials: no reflectance for polygons {missing}")
+    return np.asarray([doc[n] for n in polygon_names], dtype=np.float64)

@@ -1,0 +1,349 @@
+"""Inverse radiosity: the light's goniometric and every polygon's reflectance from photographs.
+
+Grosch, Müller, Kresse 2003, sections 2.2-2.3. In the bundle's convention
+(``L = rho/pi (I(w) cos(theta) / r^2 + E_indirect)``, ``B = pi L``) a patch i of polygon k lit
+by the light satisfies ``B_i = rho_k (I(w_i) G_i + H_i)``, where ``G_i`` is the mean of
+``V cos(theta) / r^2`` over the patch's pixel footprints (:func:`light_geometry`) and
+``H_i = sum_j F_ij B_j`` the indirect irradiance from the *measured* radiosities of all other
+patches (divided by the patch's :func:`free_fraction` where it is partly buried). Hence
+
+    EQ1   I(w_i) = (B_i / rho_k - H_i) / G_i            (rho_k known)
+    EQ2   rho_k  = B_i / (I(w_i) G_i + H_i)              (I(w_i) known)
+
+1. EQ1 on the known polygon's directly lit patches gives the first intensity samples.
+2. Propagation (the paper's algorithm): the unknown polygon whose lit patches are seen from the
+   light closest in angle to a known sample gets its reflectance from EQ2 (median over its
+   patches near the known directions, with the nearest known intensity); its lit patches join
+   the samples by EQ1; repeated until every polygon the light sees directly is done.
+3. Joint refinement: with ``s_k = 1/rho_k``, EQ1 makes every sample's intensity linear in the
+   s_k; the s_k of all polygons are solved together (weighted least squares, Huber IRLS) so
+   that every sample's intensity is predicted by its neighbours in direction by a local
+   linear fit: the goniometric is parametrised by the samples themselves and asked to be
+   locally linear across every polygon border at once, so the propagation chain's error does
+   not accumulate. (The known polygon's s is fixed: it sets the scale.)
+4. Polygons seen but not lit directly: ``rho = B / H`` (median over patches), flagged.
+5. H needs the radiosity of patches no view shows. The first pass fills an unseen patch with
+   its polygon's mean measured radiosity (else every seen patch's mean); after each pass they
+   are filled by a forward solve ``B_u = rho_u (E_u + F_us B_s + F_uu B_u)`` with the current
+   goniometric (it fades to 0 beyond the samples' coverage) and reflectances, unseen polygons
+   taking ``unseen_reflectance`` (flagged), and steps 1-4 repeat (``outer_iterations``).
+
+Non-physical intermediates are clamped and counted (``Reconstruction.clamped``): EQ1
+numerators ``B/rho - H < 0``, reflectances outside ``[0, max_reflectance]``. Every result has
+an error: reflectance standard errors (patch scatter, or the joint fit's covariance), per-sample
+intensity errors from the pixel noise and H's error, and the joint fit's roughness.
+
+==========================  ================================================================
+``min_lit_fraction``        a patch is lit directly when this fraction of its footprints sees
+                            the light (0.5); ``full_lit_fraction`` (0.9): samples prefer these
+``min_sample_share``        a lit patch gives an intensity sample when its direct share
+                            ``I G / (I G + H)`` is at least this (0.05)
+``min_direct_share``        a polygon whose median share is below this is flagged (0.1)
+``max_reflectance``         reflectances are clamped to this (0.98)
+``joint_neighbours``        neighbours of the joint refinement's local linear fits (8)
+``outer_iterations``        passes of steps 1-5 (4)
+``unseen_reflectance``      a number (0.7), ``"known"`` (grey at the known reflectance's
+                            mean) or ``"mean"`` (area-weighted mean of the recovered ones)
+``extrapolation_taper_deg`` the goniometric fades to 0 over this beyond coverage (20)
+``fill_uncertainty``        relative error assumed for forward-filled radiosities (0.3)
+==========================  ================================================================
+
+The surfaces no view shows are mostly ceilings and the walls behind the camera; their
+reflectance cannot be measured, and it sets the unseen part of H, to which the intensities are
+sensitive (about 0.3 % per 1 % of reflectance when half of H comes from unseen surfaces; the
+reflectances much less, the errors of I and H cancel in EQ2). The default 0.7 grey is a typical
+interior value (ceilings 0.7-0.85, walls 0.5-0.7) and the paper's own known reflectance; the
+mean of the recovered reflectances is biased low by floors, which every room photograph shows.
+
+Modules: :mod:`relight.inverse.definitions` (options, result types, error),
+:mod:`relight.inverse.light_geometry`
+(G, the directions and the free fraction), :mod:`relight.inverse.propagation` (EQ1, EQ2, steps
+1-2), :mod:`relight.inverse.joint` (step 3) and this one (steps 4-5, the outer loop, the errors
+and flags: :func:`reconstruct`). Every name above stays importable from here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+
+from relight.core.goniometric import Goniometric, GoniometricError, frame_from_samples
+from relight.inverse.definitions import (
+    MAD_TO_SIGMA,
+    MIN_G,
+    ClampCounter,
+    InverseOptions,
+    InverseRadiosityError,
+    LightGeometry,
+    Reconstruction,
+)
+from relight.inverse.joint import HUBER_C, REL_NOISE_FLOOR, refine_jointly
+from relight.inverse.light_geometry import free_fraction, light_geometry
+from relight.inverse.propagation import eq1_intensity, eq2_reflectance, propagate, robust_mean
+from relight.transport.patch_split import Patches
+from relight.transport.radiosity_solver import solve_radiosity
+
+__all__ = [
+    "HUBER_C",
+    "MAD_TO_SIGMA",
+    "MIN_G",
+    "REL_NOISE_FLOOR",
+    "InverseOptions",
+    "InverseRadiosityError",
+    "LightGeometry",
+    "Reconstruction",
+    "eq1_intensity",
+    "eq2_reflectance",
+    "fit_goniometric",
+    "free_fraction",
+    "light_geometry",
+    "reconstruct",
+]
+
+logger = logging.getLogger(__name__)
+
+
+def _forward_fill(F, B_meas, seen, polygon, rho_poly, E):
+    """Radiosity of unseen patches: B_u = rho_u (E_u + F_us B_s + F_uu B_u), B_s measured."""
+    B = B_meas.copy()
+    u, s = np.flatnonzero(~seen), np.flatnonzero(seen)
+    if u.size:
+        E_u = E[u] + F[np.ix_(u, s)] @ B_meas[s]
+        rho_u = np.clip(rho_poly[polygon[u]], 0.0, 0.999)
+        sol = solve_radiosity(
+            F[np.ix_(u, u)], rho_u, E_u, method="gmres", tol=1e-5, raise_on_failure=False
+        )
+        B[u] = sol.B
+    return B
+
+
+def _unseen_prior(opts: InverseOptions, rho_known, rho_rec, area_rec) -> np.ndarray:
+    u = opts.unseen_reflectance
+    if u == "known":
+        return np.full(3, float(np.mean(rho_known)))
+    if u == "mean":
+        return (area_rec[:, None] * rho_rec).sum(0) / max(area_rec.sum(), 1e-30)
+    value = float(u)
+    if not 0 <= value < 1:
+        raise InverseRadiosityError(f"unseen_reflectance must be in [0, 1), got {value}")
+    return np.full(3, value)
+
+
+def fit_goniometric(
+    dir_in_world: np.ndarray, I: np.ndarray, taper_deg: float = 20.0
+) -> tuple[Goniometric, np.ndarray]:
+    """The goniometric of intensity samples and its frame ``luminaire_from_world``.
+
+    The frame puts nadir on the samples' intensity-weighted mean direction (the world frame if
+    they have no dominant axis). Beyond the samples' coverage the table fades linearly to 0
+    over ``taper_deg``: no sample says the light shines there, and an intensity carried on
+    from the nearest samples would light surfaces (a ceiling above a downlight) it never lit.
+    """
+    try:
+        frame = frame_from_samples(dir_in_world, weights=I.sum(axis=1) + 1e-30)
+    except GoniometricError:
+        logger.warning("intensity samples have no dominant axis: luminaire frame = world")
+        frame = np.eye(3)
+    d = dir_in_world @ frame.T
+    if len(I) < 3:  # from_samples needs 3: repeat the first, nudged
+        pad = 3 - len(I)
+        d = np.vstack([d, d[:1] + np.array([[1e-3, 0, 0], [0, 1e-3, 0]])[:pad]])
+        I = np.vstack([I, np.repeat(I[:1], pad, axis=0)])
+    g = Goniometric.from_samples(d, I)
+    beyond = np.maximum(g.nearest_sample_deg - g.coverage_deg, 0.0)
+    fade = np.clip(1.0 - beyond / taper_deg, 0.0, 1.0)
+    return dataclasses.replace(g, rgb=g.rgb * fade[:, :, None]), frame
+
+
+def reconstruct(
+    patches: Patches,
+    B: np.ndarray,
+    B_stderr: np.ndarray,
+    seen: np.ndarray,
+    F: np.ndarray,
+    geo: LightGeometry,
+    known_polygon: int,
+    known_rho: np.ndarray,
+    options: InverseOptions | None = None,
+    *,
+    F_row_stderr: np.ndarray | None = None,
+    B_unseen: np.ndarray | None = None,
+    free: np.ndarray | None = None,
+) -> Reconstruction:
+    """Steps 1-5 of the module docstring.
+
+    Parameters
+    ----------
+    patches : the scene's P patches
+    B, B_stderr : float (P, 3), measured radiosity (pi x mean radiance) and its standard error
+    seen : bool (P,), patches some view measured
+    F : float (P, P), form factors (patch i to patch j)
+    geo : :class:`LightGeometry` at the light position
+    known_polygon, known_rho : index of the polygon of known reflectance, its RGB (3,)
+    options : :class:`InverseOptions`
+    F_row_stderr : optional float (P,), standard error of F's row sums (enters H's error)
+    B_unseen : optional float (P, 3), a first estimate of the unseen patches' radiosity
+        (e.g. a forward model's); default their polygon's mean measured radiosity
+    free : optional float (P,), :func:`free_fraction`: H of a patch partly buried in other
+        geometry is divided by it (its seen part gets all of the patch's indirect light)
+
+    Raises
+    ------
+    InverseRadiosityError
+        Shapes disagree, a known reflectance outside (0, 1), or the known polygon has no seen
+        patch the light shines on (nothing anchors the intensities).
+    """
+    opts = options or InverseOptions()
+    names = patches.polygon_names
+    K, P = len(names), len(patches)
+    polygon = np.asarray(patches.polygon)
+    B = np.asarray(B, dtype=np.float64)
+    B_err = np.asarray(B_stderr, dtype=np.float64)
+    seen = np.asarray(seen, bool)
+    rho_known = np.asarray(known_rho, dtype=np.float64).reshape(3)
+    if B.shape != (P, 3) or B_err.shape != (P, 3) or seen.shape != (P,) or F.shape != (P, P):
+        raise InverseRadiosityError(
+            f"shapes disagree with {P} patches: B {B.shape}, B_stderr {B_err.shape}, "
+            f"seen {seen.shape}, F {F.shape}"
+        )
+    if not (rho_known.min() > 0 and rho_known.max() < 1):
+        raise InverseRadiosityError(f"known reflectance {rho_known} must lie in (0, 1)")
+    if not (np.isfinite(B).all() and np.isfinite(B_err).all()):
+        raise InverseRadiosityError("measured radiosities B or B_stderr are not finite")
+    lit = seen & (geo.lit_fraction >= opts.min_lit_fraction) & (geo.G > MIN_G)
+    full = lit & (geo.lit_fraction >= opts.full_lit_fraction)
+    if not (lit & (polygon == known_polygon)).any():
+        n_seen = int((seen & (polygon == known_polygon)).sum())
+        why = (
+            "is seen in no view"
+            if n_seen == 0
+            else f"has {n_seen} seen patches but the light shines directly on none of them "
+            f"(lit fraction >= {opts.min_lit_fraction})"
+        )
+        raise InverseRadiosityError(
+            f"known polygon {names[known_polygon]!r} {why}: no intensity can be anchored; "
+            "give the reflectance of a seen polygon the light shines on"
+        )
+    if opts.outer_iterations < 1:
+        raise InverseRadiosityError(f"outer_iterations must be >= 1, got {opts.outer_iterations}")
+    area = np.bincount(polygon, weights=patches.areas, minlength=K)
+    seen_poly = np.bincount(polygon[seen], minlength=K) > 0
+    Ff = np.asarray(F, dtype=np.float64)
+
+    # First fill of unseen patches: their polygon's mean measured radiosity, else the scene's
+    B_fill = B.copy()
+    for k in range(K):
+        u, s = (polygon == k) & ~seen, (polygon == k) & seen
+        B_fill[u] = B[s].mean(axis=0) if s.any() else B[seen].mean(axis=0)
+    if B_unseen is not None:
+        B_fill[~seen] = np.asarray(B_unseen, dtype=np.float64)[~seen]
+    rho = np.zeros((K, 3))
+    rho_change, it, rough = np.inf, 0, 0.0
+    free_f = np.ones(P) if free is None else np.clip(np.asarray(free, np.float64), 0.05, 1.0)
+    for it in range(1, opts.outer_iterations + 1):
+        counter = ClampCounter()  # the clamps of the last pass are reported
+        H = (Ff @ B_fill) / free_f[:, None]
+        rho_p, err, done, order, samples = propagate(
+            lit, full, B, H, geo, polygon, known_polygon, rho_known, opts, counter
+        )
+        rho_new = rho_p.copy()
+        if opts.joint:
+            rho_j, err_j, rough = refine_jointly(
+                samples, B, B_err, H, geo, polygon, known_polygon, rho_p, opts, counter
+            )
+            refined = np.isfinite(err_j).all(axis=1)
+            rho_new[refined], err[refined] = rho_j[refined], err_j[refined]
+        # Polygons seen but not lit directly: rho = B / H
+        for k in np.flatnonzero(seen_poly & ~done):
+            sk = np.flatnonzero(seen & (polygon == k) & (H.min(axis=1) > 0))
+            if sk.size:
+                zero = np.zeros(sk.size)
+                rho_k = eq2_reflectance(
+                    B[sk], zero[:, None], zero, H[sk], opts.max_reflectance, counter
+                )
+                rho_new[k], err[k] = robust_mean(rho_k)
+        recovered = seen_poly & (rho_new.max(axis=1) > 0)
+        prior = _unseen_prior(opts, rho_known, rho_new[recovered], area[recovered])
+        rho_new[~recovered] = prior
+        rho_change = float(np.max(np.abs(rho_new - rho) / np.maximum(rho_new, 1e-6)))
+        rho_prev, rho = rho, rho_new
+        # Intensity samples by EQ1 with the current reflectances; the goniometric from them
+        I_s = eq1_intensity(B[samples], rho[polygon[samples]], H[samples], geo.G[samples])
+        gonio, frame = fit_goniometric(geo.direction[samples], I_s, opts.extrapolation_taper_deg)
+        logger.info(
+            "outer pass %d: max relative reflectance change %.2e (polygon %r)",
+            it,
+            rho_change,
+            names[
+                int(np.argmax(np.max(np.abs(rho_new - rho_prev) / np.maximum(rho_new, 1e-6), 1)))
+            ],
+        )
+        if it == opts.outer_iterations or seen.all():
+            break
+        # Forward-fill the unseen patches with the current light and reflectances
+        E = gonio.intensity_world(geo.direction, frame) * geo.G[:, None]
+        B_fill = _forward_fill(Ff, B, seen, polygon, rho, E)
+
+    # Errors of H (pixel noise, F's row error, the fill) and of the samples
+    row_err = np.zeros(P) if F_row_stderr is None else np.asarray(F_row_stderr, np.float64)
+    H_err = np.sqrt(
+        (Ff**2) @ (B_err**2)
+        + (opts.fill_uncertainty * (Ff[:, ~seen] @ B_fill[~seen])) ** 2
+        + (row_err[:, None] * H) ** 2
+    )
+    I_err = np.sqrt((B_err[samples] / rho[polygon[samples]]) ** 2 + H_err[samples] ** 2)
+    I_err /= geo.G[samples, None]
+    direct = I_s * geo.G[samples, None]
+    frac = (direct / np.maximum(direct + H[samples], 1e-30)).mean(axis=1)
+    share = np.zeros(K)
+    for k in np.unique(polygon[samples]):
+        share[k] = float(np.median(frac[polygon[samples] == k]))
+
+    # Status and flags of every polygon
+    status, uncertain = [], {}
+    for k in range(K):
+        if k == known_polygon:
+            status.append("known")
+        elif done[k]:
+            status.append("direct")
+        elif seen_poly[k]:
+            status.append("indirect")
+            uncertain[names[k]] = "not lit directly: reflectance from indirect light alone"
+        else:
+            status.append("unseen")
+            uncertain[names[k]] = (
+                f"seen in no view: reflectance assumed {np.round(prior, 3).tolist()} "
+                f"(unseen_reflectance={opts.unseen_reflectance!r}) for the indirect light"
+            )
+            err[k] = np.inf
+        if status[-1] in ("known", "direct") and share[k] < opts.min_direct_share:
+            uncertain[names[k]] = (
+                f"barely lit directly (direct share {share[k]:.3f} of its irradiance): "
+                "its intensities and reflectance are uncertain"
+            )
+    err[known_polygon] = 0.0
+    return Reconstruction(
+        rho=rho,
+        rho_stderr=err,
+        status=tuple(status),
+        uncertain=uncertain,
+        sample_patch=samples,
+        sample_direction=geo.direction[samples],
+        sample_intensity=I_s,
+        sample_stderr=I_err,
+        goniometric=gonio,
+        luminaire_from_world=frame,
+        B_filled=B_fill,
+        H=H,
+        H_stderr=H_err,
+        order=tuple(names[k] for k in order),
+        propagation_rho=rho_p,
+        direct_share=share,
+        clamped=dict(counter),
+        roughness=rough,
+        iterations=it,
+        rho_change=rho_change,
+        unseen_rho=prior,
+    )

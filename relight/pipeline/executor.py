@@ -1,0 +1,246 @@
+"""Executors: where a stage body runs. They receive small references (a :class:`StageTask`:
+the store's root, the stage name, its parameters and its inputs' digests), never arrays, so
+the same task runs in this process, in a local process pool, or on a Dask worker that
+shares the artifact store.
+
+``execute_task`` is idempotent: if the run record for the task's key already exists it
+returns it without running (a retried or resumed task costs nothing).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import importlib
+import logging
+import multiprocessing
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from relight.pipeline.stage import StageContext, StageSpec, registered_stages
+from relight.pipeline.store import ArtifactStore, RunRecord
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PLUGINS = tuple(
+    m.strip() for m in os.environ.get("RELIGHT_PLUGINS", "relight.dag").split(",") if m.strip()
+)
+"""Modules that declare stages; ``$RELIGHT_PLUGINS`` (comma-separated) replaces the default."""
+ProgressFn = Callable[[str, float, str], None]
+
+
+def load_plugins(modules: tuple[str, ...] = DEFAULT_PLUGINS) -> None:
+    """Import the modules that declare stages (the pipeline never imports them by name)."""
+    for name in modules:
+        importlib.import_module(name)
+
+
+def _stage_package(module_name: str) -> str:
+    """The package whose stages a plugin module declares: its ``STAGE_PACKAGE`` (a module
+    that imports stages from elsewhere, like ``relight.dag``), else the module itself."""
+    return getattr(importlib.import_module(module_name), "STAGE_PACKAGE", module_name)
+
+
+def plugin_stages(modules: tuple[str, ...] = DEFAULT_PLUGINS) -> dict[str, StageSpec]:
+    """The stages declared by these plugin modules (imported if needed)."""
+    load_plugins(modules)
+    packages = [_stage_package(m) for m in modules]
+    return {
+        name: spec
+        for name, spec in registered_stages().items()
+        if any(
+            spec.body.__module__ == p or spec.body.__module__.startswith(p + ".") for p in packages
+        )
+    }
+
+
+@dataclass(frozen=True)
+class StageTask:
+    """Everything a worker needs to run one stage: small, picklable references."""
+
+    store_root: str
+    stage: str
+    key: str
+    params: dict[str, Any]
+    inputs: dict[str, str]
+    libraries: dict[str, str] = field(default_factory=dict)
+    plugins: tuple[str, ...] = DEFAULT_PLUGINS
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    outputs: dict[str, str]
+    figures: dict[str, Any]
+    seconds: float
+    reused: bool = False
+
+
+def execute_task(task: StageTask, progress: ProgressFn | None = None) -> TaskResult:
+    """Run one stage body and commit its outputs (trees first, run record last)."""
+    load_plugins(task.plugins)
+    spec = registered_stages()[task.stage]
+    store = ArtifactStore(task.store_root)
+    existing = store.read_record(task.key)
+    if existing is not None:
+        return TaskResult(existing.outputs, existing.figures, existing.seconds, reused=True)
+    params = spec.params(**task.params)
+    input_paths = {local: store.tree_path(digest) for local, digest in task.inputs.items()}
+
+    def report(fraction: float, message: str) -> None:
+        if progress is not None:
+            progress(task.stage, fraction, message)
+
+    with store.staging_dir() as staging:
+        output_paths = {}
+        for i, name in enumerate(spec.outputs):
+            output_paths[name] = staging / f"out{i}"
+            output_paths[name].mkdir()
+        ctx = StageContext(spec, params, input_paths, output_paths, report)
+        start = time.perf_counter()
+        spec.body(ctx)
+        seconds = time.perf_counter() - start
+        outputs = {name: store.commit_tree(path) for name, path in output_paths.items()}
+    record = RunRecord(
+        key=task.key,
+        stage=task.stage,
+        version=spec.version,
+        params=params.model_dump(mode="json"),
+        inputs=dict(task.inputs),
+        outputs=outputs,
+        figures=_jsonable(ctx.figures),
+        seconds=round(seconds, 4),
+        libraries=dict(task.libraries),
+    )
+    store.write_record(record)
+    return TaskResult(outputs, record.figures, record.seconds)
+
+
+def _jsonable(value: Any) -> Any:
+    """Figures as plain JSON (numpy scalars and arrays converted, NaN refused)."""
+    import json
+    import math
+
+    def convert(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {str(k): convert(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [convert(x) for x in v]
+        if hasattr(v, "tolist"):
+            return convert(v.tolist())
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    out = convert(value)
+    json.dumps(out, allow_nan=False)
+    return out
+
+
+class Executor(Protocol):
+    """Runs StageTasks; ``submit`` returns a concurrent.futures.Future of a TaskResult."""
+
+    name: str
+
+    def submit(self, task: StageTask) -> cf.Future[TaskResult]: ...
+
+    def shutdown(self) -> None: ...
+
+
+class InlineExecutor:
+    """Runs each task in the calling process (debugging, tests)."""
+
+    name = "inline"
+
+    def __init__(self, progress: ProgressFn | None = None) -> None:
+        self._progress = progress
+
+    def submit(self, task: StageTask) -> cf.Future[TaskResult]:
+        future: cf.Future[TaskResult] = cf.Future()
+        try:
+            future.set_result(execute_task(task, self._progress))
+        except BaseException as exc:  # handed to the caller through the future
+            future.set_exception(exc)
+        return future
+
+    def shutdown(self) -> None:
+        pass
+
+
+_worker_queue: Any = None
+
+
+def _init_worker(progress_queue: Any) -> None:
+    global _worker_queue
+    _worker_queue = progress_queue
+
+
+def _queue_progress(stage: str, fraction: float, message: str) -> None:
+    if _worker_queue is not None:
+        _worker_queue.put((stage, fraction, message))
+
+
+def _run_in_worker(task: StageTask) -> TaskResult:
+    return execute_task(task, _queue_progress)
+
+
+class ProcessPoolExecutor:
+    """Runs tasks in a local pool of spawned processes; a stage that crashes its process
+    (a segfault, SIGKILL, out of memory) fails its task without taking the caller down."""
+
+    name = "local"
+
+    def __init__(self, workers: int = 1, progress: ProgressFn | None = None) -> None:
+        self._workers = workers
+        self._queue = multiprocessing.get_context("spawn").Queue()
+        self._pool = self._new_pool()
+        self._progress = progress
+        self._stop = threading.Event()
+        self._drain = threading.Thread(target=self._drain_progress, daemon=True)
+        self._drain.start()
+
+    def _drain_progress(self) -> None:
+        while not self._stop.is_set():
+            try:
+                stage, fraction, message = self._queue.get(timeout=0.2)
+            except (queue.Empty, EOFError, OSError):
+                continue
+            if self._progress is not None:
+                self._progress(stage, fraction, message)
+
+    def _new_pool(self) -> cf.ProcessPoolExecutor:
+        """A pool of ``workers`` spawned processes reporting progress to our queue."""
+        return cf.ProcessPoolExecutor(
+            max_workers=self._workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(self._queue,),
+        )
+
+    def submit(self, task: StageTask) -> cf.Future[TaskResult]:
+        try:
+            return self._pool.submit(_run_in_worker, task)
+        except cf.process.BrokenProcessPool:
+            # A crashed stage broke the pool: later tasks get a fresh one
+            self._pool = self._new_pool()
+            return self._pool.submit(_run_in_worker, task)
+
+    def shutdown(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._stop.set()
+        self._drain.join(timeout=1)
+
+
+def make_executor(name: str, progress: ProgressFn | None = None, workers: int = 1) -> Executor:
+    """``inline``, ``local`` (process pool) or ``dask://host:port`` (a later issue)."""
+    if name == "inline":
+        return InlineExecutor(progress)
+    if name == "local":
+        return ProcessPoolExecutor(workers=workers, progress=progress)
+    if name.startswith("dask://") or name == "dask-local":
+        module = importlib.import_module("relight.pipeline.dask_executor")
+        return module.DaskExecutor(name, progress=progress)
+    raise ValueError(f"unknown executor {name!r}: use 'inline', 'local' or 'dask://HOST:PORT'")

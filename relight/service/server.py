@@ -1,0 +1,102 @@
+"""``relight serve``: run the API with uvicorn, or manage keys.
+
+    relight serve [--host H] [--port P] [--data DIR] [--database URL] [--executor E]
+    relight serve --data DIR --create-key TENANT     print a new API key and exit
+
+One uvicorn process per instance: the runner lives in it (several instances may share one
+PostgreSQL database and artifact store; each takes queued jobs).
+``python -m service.server openapi [FILE]`` writes the OpenAPI document (docs/openapi.json).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+from relight.service.settings import Settings, settings_from
+
+log = logging.getLogger(__name__)
+
+
+def create_key_for(settings: Settings, tenant: str) -> str:
+    """A new API key for ``tenant`` (migrating the database first)."""
+    from relight.service.auth import create_key
+    from relight.service.db import Database, migrate
+
+    settings.data.mkdir(parents=True, exist_ok=True)
+    migrate(settings.database_url)
+    db = Database(settings.database_url)
+    try:
+        return create_key(db, tenant)
+    finally:
+        db.dispose()
+
+
+def serve(args: argparse.Namespace) -> int:
+    """Entry point of ``relight serve`` (args: host, port, data, database, executor,
+    and optionally create_key)."""
+    settings = settings_from(args)
+    tenant = getattr(args, "create_key", None)
+    if tenant:
+        from relight.service.auth import InvalidTenant
+
+        try:
+            key = create_key_for(settings, tenant)
+        except InvalidTenant as exc:
+            print(f"invalid tenant: {exc}", file=sys.stderr)
+            return 2
+        print(key)
+        return 0
+    import uvicorn
+
+    from relight.service.app import create_app
+
+    logging.getLogger("service").setLevel(logging.INFO)
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app,
+        host=args.host,
+        port=args.port,
+        log_level="warning",
+        access_log=False,
+        timeout_graceful_shutdown=10,
+        limit_concurrency=1000,
+    )
+    server = uvicorn.Server(config)
+    print(
+        f"relight API on http://{args.host}:{args.port} "
+        f"(data {settings.data}, {settings.database_url.split(':', 1)[0]}, "
+        f"executor {settings.executor})",
+        file=sys.stderr,
+        flush=True,
+    )
+    server.run()
+    return 0
+
+
+def openapi_document() -> dict[str, Any]:
+    """The OpenAPI document of the app (independent of settings and environment)."""
+    from relight.service.app import create_app
+
+    return create_app(Settings(data=Path("relight-data"), plugins=())).openapi()
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["openapi"]:
+        text = json.dumps(openapi_document(), indent=1, sort_keys=True) + "\n"
+        if len(argv) > 1:
+            Path(argv[1]).write_text(text)
+        else:
+            sys.stdout.write(text)
+        return 0
+    print("usage: python -m service.server openapi [FILE]", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
