@@ -21,7 +21,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from relight.capture import hdr_fusion as hm  # noqa: E402
+from relight.capture.hdr_align import detect_registration_border  # noqa: E402
+from relight.capture.hdr_brackets import resolve_exposure_times  # noqa: E402
+from relight.capture.hdr_response import calibrate_response  # noqa: E402
+from relight.capture.radiance_map import merge_hdr  # noqa: E402
 from relight.core import imageio  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -54,7 +57,7 @@ def stacks(data: Path):
     if memorial.is_dir():
         files, times = image_list(memorial)
         images = [imageio.read_ldr_u8(f) for f in files]
-        ignore = np.stack([hm.detect_registration_border(im) for im in images])
+        ignore = np.stack([detect_registration_border(im) for im in images])
         yield "memorial", images, times, ignore, imageio.read_image(memorial / "memorial.hdr")
     taipei = data / "hdr_brackets" / "taipei_ssarcandy"
     if taipei.is_dir():
@@ -64,19 +67,17 @@ def stacks(data: Path):
     if (bundle / "scene.json").is_file():
         view = json.loads((bundle / "scene.json").read_text())["views"][0]
         files = [bundle / e["file"] for e in view["exposures"]]
-        times = hm.resolve_exposure_times(
-            files, [e.get("exposure_time") for e in view["exposures"]]
-        )
+        times = resolve_exposure_times(files, [e.get("exposure_time") for e in view["exposures"]])
         reference = imageio.read_image(bundle / view["hdr"])
         yield "example-room", [imageio.read_ldr_u8(f) for f in files], times, None, reference
 
 
 def measure(name, images, times, ignore, reference, method) -> dict:
     t_cal, response = best_of(
-        lambda: hm.calibrate_response(images, times, method=method, ignore=ignore)
+        lambda: calibrate_response(images, times, method=method, ignore=ignore)
     )
     t_merge, result = best_of(
-        lambda: hm.merge_hdr(images, times, response, method=method, ignore=ignore)
+        lambda: merge_hdr(images, times, response, method=method, ignore=ignore)
     )
     row = {
         "stack": name,
@@ -162,8 +163,10 @@ def reconstruction_bench() -> None:
     import tempfile
 
     import relight.dag  # noqa: F401
-    from relight.capture.steps import ReconstructGeometryParams
-    from relight.capture.steps_recon import run_reconstruct_geometry
+    from relight.capture.reconstruct_geometry import (
+        ReconstructGeometryParams,
+        reconstruct_geometry,
+    )
     from relight.core.cameras import load_cameras
     from relight.core.mesh_io import load_polygon_mesh
     from relight.pipeline.stage import StageContext, registered_stages
@@ -216,7 +219,7 @@ def reconstruction_bench() -> None:
                 spec, ReconstructGeometryParams(), inputs, {"geometry.source": out / "geometry"}
             )
             start = time.perf_counter()
-            run_reconstruct_geometry(ctx)
+            reconstruct_geometry(ctx)
             seconds = time.perf_counter() - start
             mesh = load_polygon_mesh(out / "geometry" / "mesh.ply")
             if cams is None:

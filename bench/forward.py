@@ -9,9 +9,9 @@ Every section is a function printing its own block, so more (a view render) can 
     .venv/bin/python bench/forward.py [--target-size-m 0.25] [--seed 0] [--max-sweeps 2000]
 
 The room is ``/work/shared/data/scenes/example-room`` (``../shared/data`` beside the checkout),
-cut into patches by :mod:`relight.transport.patch_split`; the light is the scene's truth (a Mitsuba
-spot),
-its reflectances the truth's. Timings are wall seconds on this machine (2 cores, shared).
+cut into patches by :mod:`relight.transport.patch_split`; the light is the scene's truth (a
+Mitsuba spot), its reflectances the truth's. Timings are wall seconds on this machine (2 cores,
+shared).
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -29,8 +28,10 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from relight.core.light import Light  # noqa: E402
 from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
 from relight.core.sampling import LightSampler  # noqa: E402
+from relight.pipeline.executor import plugin_stages  # noqa: E402
 from relight.transport.direct_light import direct_irradiance  # noqa: E402
 from relight.transport.form_factor_sampling import dense_memory_bytes, form_factors  # noqa: E402
 from relight.transport.patch_split import make_patches  # noqa: E402
@@ -40,6 +41,11 @@ from relight.transport.raycast import RayCaster  # noqa: E402
 ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
 RHOS = (0.5, 0.9, 0.99, 0.999)
 TOL = 1e-6
+LIGHT_GRID_LEVELS = 8
+"""The bench's light grid is split 2^8 times, finer than :meth:`Light.with_sampler` would for
+its 16 rays (2^4), with ``LIGHT_POINTS_PER_CELL`` points per cell instead of the library's 8:
+the figures of this section have always been measured on this grid."""
+LIGHT_POINTS_PER_CELL = 4
 
 
 def header(title: str) -> None:
@@ -47,11 +53,9 @@ def header(title: str) -> None:
 
 
 def default_target_size() -> float:
-    """patches.target_size_m of configs/defaults.toml (0.25 if absent)."""
-    path = REPO / "configs" / "defaults.toml"
-    if path.is_file():
-        return float(tomllib.loads(path.read_text()).get("patches", {}).get("target_size_m", 0.25))
-    return 0.25
+    """The ``patches`` stage's default ``target_size_m`` (declared once, in its params model)."""
+    spec = plugin_stages(("relight.dag",))["patches"]
+    return float(spec.params.model_fields["target_size_m"].default)
 
 
 def spot_intensity(truth: dict):
@@ -67,6 +71,16 @@ def spot_intensity(truth: dict):
         return profile[:, None] * rgb
 
     return intensity
+
+
+class TruthSpot:
+    """The truth's spot as a light's intensity table (world directions; no frame)."""
+
+    def __init__(self, truth: dict) -> None:
+        self.intensity = spot_intensity(truth)
+
+    def intensity_world(self, dir_in_world: np.ndarray, luminaire_from_world) -> np.ndarray:
+        return self.intensity(dir_in_world)
 
 
 def section_scene(target_size_m: float):
@@ -121,12 +135,17 @@ def section_form_factors(patches, tri, caster, seed: int):
 def section_direct_light(patches, caster, truth, bundle, seed: int, n_samples: int = 16):
     header("direct light at patch centres")
     extent = bundle["light"].get("extent")
+    light = Light.make(truth["light_position"], extent, TruthSpot(truth))
     sampler = LightSampler(
-        np.asarray(truth["light_position"]), extent, 8, 4, np.random.default_rng(seed)
+        light.position_in_world,
+        light.extent_or_none,
+        LIGHT_GRID_LEVELS,
+        LIGHT_POINTS_PER_CELL,
+        np.random.default_rng(seed),
     )
     t0 = time.perf_counter()
     d = direct_irradiance(
-        patches.centers, patches.normals, spot_intensity(truth), sampler, caster, n_samples
+        patches.centers, patches.normals, light.intensity_world, sampler, caster, n_samples
     )
     seconds = time.perf_counter() - t0
     lit = d.E[:, 1] > 0

@@ -3,13 +3,13 @@
 The example room (``/work/shared/data/scenes/example-room``, a Mitsuba 3 render) is solved once
 with the true light and reflectances (patches, form factors, direct light, radiosity: the
 shared modules), then its view is rendered with several settings of the indirect method,
-gather rays, shadow rays and supersampling (:func:`relight.transport.render_view.render_view`). Each
-render at 320x240 is printed with its wall and CPU seconds and its error against Mitsuba's
-photo (:func:`relight.transport.render_view.image_errors`: per-pixel relative error as a multiple of
-Mitsuba's own noise floor, 8x8 block means, blocks of the directly lit floor); at 1920x1080
-(the camera's intrinsics scaled per axis, the same field of view) only the times, as there is
-no reference. Mitsuba's spot is a point light: rows with the bundle's light box (2 cm) differ
-from it only in penumbrae; the row "point" uses a point light.
+gather rays, shadow rays and supersampling (:func:`relight.transport.render_view.render_view`).
+Each render at 320x240 is printed with its wall and CPU seconds and its error against Mitsuba's
+photo (:func:`relight.transport.image_errors.image_errors`: per-pixel relative error as a
+multiple of Mitsuba's own noise floor, 8x8 block means, blocks of the directly lit floor); at
+1920x1080 (the camera's intrinsics scaled per axis, the same field of view) only the times, as
+there is no reference. Mitsuba's spot is a point light: rows with the bundle's light box (2 cm)
+differ from it only in penumbrae; the row "point" uses a point light.
 
     .venv/bin/python bench/forward_view.py [--patch-size-m 0.5] [--seed 0] [--no-hd]
 
@@ -33,12 +33,14 @@ sys.path.insert(0, str(REPO))
 
 from relight.core.cameras import load_cameras  # noqa: E402
 from relight.core.imageio import read_image  # noqa: E402
+from relight.core.light import Light  # noqa: E402
 from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
 from relight.transport.form_factor_sampling import form_factors  # noqa: E402
+from relight.transport.forward_solution import reflectance_per_patch, solve_forward  # noqa: E402
+from relight.transport.image_errors import image_errors  # noqa: E402
 from relight.transport.patch_split import make_patches  # noqa: E402
 from relight.transport.raycast import RayCaster  # noqa: E402
-from relight.transport.render_view import image_errors, render_view  # noqa: E402
-from relight.transport.steps_impl import reflectance_per_patch, solve_forward  # noqa: E402
+from relight.transport.render_view import render_view  # noqa: E402
 
 ROOM = REPO.parent / "shared" / "data" / "scenes" / "example-room"
 HD = (1920, 1080)
@@ -73,6 +75,16 @@ def spot_intensity(truth: dict):
     return intensity
 
 
+class TruthSpot:
+    """The truth's spot as a light's intensity table (world directions; no frame)."""
+
+    def __init__(self, truth: dict) -> None:
+        self.intensity = spot_intensity(truth)
+
+    def intensity_world(self, dir_in_world: np.ndarray, luminaire_from_world) -> np.ndarray:
+        return self.intensity(dir_in_world)
+
+
 def scaled_camera(cam, width: int, height: int):
     """The same view at another resolution: intrinsics scaled per axis (PINHOLE only)."""
     if cam.model != "PINHOLE":
@@ -102,16 +114,16 @@ def main() -> None:
     mesh = load_polygon_mesh(bundle / manifest["geometry"])
     caster = RayCaster(mesh.vertices, mesh.faces)
     rho = np.array([truth["reflectances"][n] for n in mesh.polygon_names], float)
-    intensity = spot_intensity(truth)
     x_L = np.asarray(truth["light_position"], float)
-    extent = np.asarray(manifest["light"]["extent"], float)
+    point_light = Light.make(x_L, None, TruthSpot(truth))
+    box_light = Light.make(x_L, manifest["light"]["extent"], point_light.goniometric)
     rng = np.random.default_rng(args.seed)
     t0 = time.perf_counter()
     patches = make_patches(mesh, args.patch_size_m)
     pc = RayCaster(patches.vertices, patches.triangles)
     ff = form_factors(patches.vertices[patches.triangles], pc, rng=rng, normals=patches.normals)
     rho_p = reflectance_per_patch(patches, mesh.polygon_names, rho)
-    fs = solve_forward(patches, ff.F, rho_p, intensity, x_L, None, caster, rng=rng)
+    fs = solve_forward(patches, ff.F, rho_p, point_light, caster, rng=rng)
     print(
         f"radiosity: {len(patches)} patches of {args.patch_size_m} m, "
         f"{time.perf_counter() - t0:.1f} s (form factors {ff.seconds:.1f} s, max row stderr "
@@ -125,16 +137,14 @@ def main() -> None:
 
     def render(label: str, camera, kw: dict):
         kw = dict(kw)
-        ext = None if kw.pop("extent", True) is False else extent
+        light = point_light if kw.pop("extent", True) is False else box_light
         t_wall, t_cpu = time.perf_counter(), time.process_time()
         r = render_view(
             camera,
             mesh,
             caster,
             rho,
-            intensity,
-            x_L,
-            ext,
+            light,
             fs.solution,
             rng=np.random.default_rng(args.seed),
             **{"shadow_rays": 16, **kw},

@@ -34,14 +34,11 @@ sys.path.insert(0, str(ROOT))
 
 from embreex import mesh_construction, rtcore_scene  # noqa: E402
 
-from relight.insertion.differential import (  # noqa: E402
-    InsertedObject,
-    InsertionSettings,
-    build_instances,
-    insert_objects,
-)
+from relight.insertion.differential import insert_objects  # noqa: E402
+from relight.insertion.inserted_object import InsertedObject, build_instances  # noqa: E402
 from relight.insertion.pixel_data_array import pixel_data_from_render  # noqa: E402
-from relight.insertion.shadow_rays import direct_change, make_light  # noqa: E402
+from relight.insertion.request import InsertionSettings  # noqa: E402
+from relight.insertion.shadow_rays import direct_change  # noqa: E402
 from relight.transport.direct_light import direct_irradiance  # noqa: E402
 from relight.transport.raycast import CompositeCaster  # noqa: E402
 from relight.transport.render_view import render_view  # noqa: E402
@@ -108,9 +105,7 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
     if not SCENE.is_dir():
         sys.exit(f"example room not found at {SCENE}")
     room = load_example_room(SCENE)
-    light = make_light(
-        room.intensity, room.position, room.extent, REFERENCE_RAYS, np.random.default_rng(0)
-    )
+    light = room.light.with_sampler(REFERENCE_RAYS, np.random.default_rng(0))
     base = room.sphere
     big = np.diag([2.0, 2.0, 2.0, 1.0])
     big[:3, 3] = [1.3, 2.4, 1.2]
@@ -139,9 +134,7 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
                 room.mesh,
                 room.scene,
                 room.rho_poly,
-                room.intensity,
-                room.position,
-                room.extent,
+                room.light,
                 rad.solution,
                 rng=np.random.default_rng(1),
                 shadow_rays=2,
@@ -150,13 +143,7 @@ def main(quick: bool = False, rays: tuple[int, ...] | None = None) -> None:
             )
         )
         pd = pixel_data_from_render(
-            render,
-            room.position,
-            room.extent,
-            shadow_rays=2,
-            ray_offset_m=RAY_OFFSET_M,
-            scene=room.scene,
-            intensity_fn=room.intensity,
+            render, room.light, shadow_rays=2, ray_offset_m=RAY_OFFSET_M, scene=room.scene
         )
         # A photo at this resolution: the model's own render (the bench measures the update)
         photo = np.asarray(render.radiance, np.float32)  # float32, as the pipeline reads it
@@ -190,7 +177,7 @@ def _placement(
 ) -> None:
     """One placement at one resolution: the table rows and the error-vs-time points
     (``brute_times``: the brute-force pass's seconds by (width, rays), kept across placements)."""
-    mesh, scene, rho_poly, intensity = room.mesh, room.scene, room.rho_poly, room.intensity
+    mesh, scene, rho_poly = room.mesh, room.scene, room.rho_poly
     W = cam.width
     inst = build_instances([obj], cache)
     both = CompositeCaster(scene, inst)
@@ -245,7 +232,7 @@ def _placement(
                 lambda n=n: direct_irradiance(
                     x,
                     nrm,
-                    intensity,
+                    light.intensity_world,
                     light.sampler,
                     both,
                     light.samples_for(n, 2),

@@ -41,8 +41,10 @@ sys.path.insert(0, str(ROOT))
 
 from relight.core.cameras import load_cameras  # noqa: E402
 from relight.core.imageio import read_image  # noqa: E402
+from relight.core.light import Light  # noqa: E402
 from relight.core.mesh_io import load_polygon_mesh  # noqa: E402
-from relight.inverse.inversion import free_fraction, light_geometry, reconstruct  # noqa: E402
+from relight.inverse.inversion import reconstruct  # noqa: E402
+from relight.inverse.light_geometry import free_fraction, light_geometry  # noqa: E402
 from relight.inverse.patch_measurement import ViewImage, measure_patch_radiosity  # noqa: E402
 from relight.transport.form_factor_sampling import form_factors  # noqa: E402
 from relight.transport.patch_split import make_patches  # noqa: E402
@@ -63,9 +65,10 @@ def spot(truth: dict, dirs: np.ndarray) -> np.ndarray:
 
 def rerender_error(mesh, patches, F, rec, geo, cam, photo, position, extent) -> float:
     """Per-pixel mean relative error of a forward render with the recovered light/materials."""
+    from relight.transport.image_errors import image_errors
     from relight.transport.indirect import patch_solution
     from relight.transport.radiosity_solver import solve_radiosity
-    from relight.transport.render_view import image_errors, render_view
+    from relight.transport.render_view import render_view
 
     rho_patch = rec.rho[patches.polygon]
     E = rec.goniometric.intensity_world(geo.direction, rec.luminaire_from_world) * geo.G[:, None]
@@ -77,9 +80,7 @@ def rerender_error(mesh, patches, F, rec, geo, cam, photo, position, extent) -> 
         mesh,
         caster,
         rec.rho,
-        lambda d: rec.goniometric.intensity_world(d, rec.luminaire_from_world),
-        np.asarray(position, float),
-        np.asarray(extent, float),
+        Light.make(position, extent, rec.goniometric, rec.luminaire_from_world),
         solution,
         rng=np.random.default_rng(0),
         shadow_rays=16,
@@ -101,7 +102,7 @@ def main(sizes: list[float], rerender: bool) -> None:
     ref = {n: np.asarray(v, float) for n, v in truth["reflectances"].items()}
     floor = None
     if rerender:
-        from relight.transport.render_view import image_errors
+        from relight.transport.image_errors import image_errors
 
         second = read_image(SCENE / "truth_photo_second_seed.exr", rgb=True)
         floor = image_errors(second, photo).pixel
@@ -131,7 +132,7 @@ def main(sizes: list[float], rerender: bool) -> None:
             measured.point_offsets,
             measured.points,
             rng=rng,
-            extent=extent,
+            extent_m=extent,
         )
         free = free_fraction(patches, caster, rng=rng)
         t_geo = time.perf_counter() - t0
@@ -205,19 +206,17 @@ def light_main(scene_dir: Path, draws: int) -> None:
     """The light_position stage's steps on one scene, timed, and the annotation Monte Carlo."""
     import copy
 
+    from relight.light.annotation_fit import fit_annotations, fit_best_combination
     from relight.light.refine import refine_light_position
-    from relight.light.steps_position import (
-        _Scene,
-        constraint_candidates,
-        fit_annotations,
-        fit_best_combination,
-    )
+    from relight.light.shadow_annotations import AnnotationScene, constraint_candidates
 
     noise_px = 0.5
     bundle = scene_dir / "bundle"
     spec = json.loads((bundle / "scene.json").read_text())
     truth = np.asarray(json.loads((scene_dir / "truth.json").read_text())["light_position"])
-    scene = _Scene(load_polygon_mesh(bundle / spec["geometry"]), load_cameras(bundle / "cameras"))
+    scene = AnnotationScene(
+        load_polygon_mesh(bundle / spec["geometry"]), load_cameras(bundle / "cameras")
+    )
     light = spec["light"]
 
     def row(name, seconds, position, cov):

@@ -14,14 +14,18 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 
 RUN useradd --create-home --uid 10001 relight
-WORKDIR /app
+WORKDIR /src
 
-# Installed editable: the service finds alembic/ and configs/ next to its sources.
-COPY pyproject.toml README.md alembic.ini ./
+# Installed as a wheel (not editable), its dependencies at the tested versions of the lock
+# (as constraints: the runtime set, without the dev extras), then the sources removed: the
+# package carries what it reads at run time (the job store's migrations,
+# relight/service/migrations/).
+COPY pyproject.toml README.md requirements.lock requirements-build.lock ./
 COPY relight ./relight
-COPY configs ./configs
-COPY alembic ./alembic
-RUN pip install -e . && mkdir -p /data && chown relight /data
+RUN pip install -c requirements.lock pip \
+    && pip install -c requirements.lock --build-constraint requirements-build.lock . \
+    && cd / && rm -rf /src && mkdir -p /data && chown relight /data
+WORKDIR /home/relight
 
 USER relight
 VOLUME ["/data"]

@@ -6,12 +6,20 @@ and its body; heavy libraries are imported inside bodies, so declaring the DAG
 (``RELIGHT_PLUGINS``, default ``relight.dag``) and never imports the science itself.
 """
 
-from relight.capture import steps as _capture  # noqa: F401
+from relight.capture import geometry as _geometry  # noqa: F401
+from relight.capture import hdr_merge as _hdr_merge  # noqa: F401
+from relight.capture import reconstruct_cameras as _reconstruct_cameras  # noqa: F401
+from relight.capture import reconstruct_geometry as _reconstruct_geometry  # noqa: F401
 from relight.core import bundle_checks as _bundle_checks  # noqa: F401
-from relight.insertion import steps as _insertion  # noqa: F401
-from relight.light import steps as _light  # noqa: F401
-from relight.transport import steps as _transport  # noqa: F401
-from relight.transport import steps_scene as _scene  # noqa: F401
+from relight.insertion import insert_objects as _insert_objects  # noqa: F401
+from relight.insertion import pixel_data as _pixel_data  # noqa: F401
+from relight.inverse import inverse_radiosity as _inverse_radiosity  # noqa: F401
+from relight.inverse import patch_radiosity as _patch_radiosity  # noqa: F401
+from relight.light import light_position as _light_position  # noqa: F401
+from relight.transport import form_factors as _form_factors  # noqa: F401
+from relight.transport import patches as _patches  # noqa: F401
+from relight.transport import radiosity as _radiosity  # noqa: F401
+from relight.transport import rerender_check as _rerender_check  # noqa: F401
 
 STAGE_PACKAGE = "relight"
 """The stages this plugin declares are those of the modules of this package."""

@@ -409,8 +409,10 @@ def run_camera_stage(scene: MultiviewScene, scale: dict, root: Path, **params) -
     """Run the ``reconstruct_cameras`` body once into ``root/cameras`` (cached by a stamp with
     its figures); returns the model folder and the figures."""
     import relight.dag  # noqa: F401  (registers the stages)
-    from relight.capture.steps import ReconstructCamerasParams
-    from relight.capture.steps_recon import run_reconstruct_cameras
+    from relight.capture.reconstruct_cameras import (
+        ReconstructCamerasParams,
+        reconstruct_cameras,
+    )
     from relight.pipeline.stage import StageContext, registered_stages
 
     stamp = root / "figures.json"
@@ -426,6 +428,6 @@ def run_camera_stage(scene: MultiviewScene, scale: dict, root: Path, **params) -
     out.mkdir(parents=True)
     spec = registered_stages()["reconstruct_cameras"]
     ctx = StageContext(spec, ReconstructCamerasParams(**params), inputs, {"cameras": out})
-    run_reconstruct_cameras(ctx)
+    reconstruct_cameras(ctx)
     stamp.write_text(json.dumps({"key": key, "figures": ctx.figures}, default=str))
     return out, ctx.figures

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from relight.core.light import MIN_DISTANCE_M
 from relight.core.sampling import LightSampler, SamplingError
-from relight.transport.direct_light import MIN_DISTANCE_M, direct_irradiance
+from relight.transport.direct_light import direct_irradiance
 from relight.transport.raycast import RayCaster
 
 POINT_LIGHT_RTOL = 1e-12

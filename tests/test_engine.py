@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from relight.pipeline.executor import InlineExecutor, ProcessPoolExecutor
+from relight.pipeline.executor import InlineExecutor
 from relight.pipeline.store import ArtifactStore
+from relight.pipeline.worker_pool import WorkerPool
 from relight.pipeline.workflow import render_run, run_bundle
 
 PLUGINS = ("tests.toy_stages",)
@@ -114,10 +115,10 @@ def test_no_render_skips_the_render_stage_with_its_reason(tmp_path):
     assert report["ok"]
 
 
-def test_process_pool_executor_runs_the_same_dag(tmp_path):
+def test_worker_pool_runs_the_same_dag(tmp_path):
     bundle = write_toy_bundle(tmp_path / "bundle")
     seen = []
-    executor = ProcessPoolExecutor(workers=2, progress=lambda s, f, m: seen.append((s, f, m)))
+    executor = WorkerPool(workers=2, progress=lambda s, f, m: seen.append((s, f, m)))
     try:
         result, _ = run(bundle, tmp_path / "out", tmp_path / "store", executor=executor)
     finally:
@@ -128,10 +129,10 @@ def test_process_pool_executor_runs_the_same_dag(tmp_path):
     assert ("toy_a", 1.0, "counted") in seen
 
 
-def test_process_pool_recovers_after_a_stage_kills_its_worker(tmp_path):
+def test_worker_pool_recovers_after_a_stage_kills_its_worker(tmp_path):
     bundle = write_toy_bundle(tmp_path / "bundle")
     plugins = (*PLUGINS, "tests.test_service_plugin")
-    executor = ProcessPoolExecutor(workers=1)
+    executor = WorkerPool(workers=1)
     try:
         crashed, _ = run_bundle(
             bundle,
@@ -141,7 +142,7 @@ def test_process_pool_recovers_after_a_stage_kills_its_worker(tmp_path):
             {"toy_crash": {"crash": True}},
             plugins=plugins,
         )
-        # The same executor, its pool broken by the SIGKILL, runs the next job
+        # The same executor, its worker replaced after each SIGKILL, runs the next job
         again, _ = run_bundle(
             bundle, tmp_path / "out2", executor, tmp_path / "store", plugins=plugins
         )

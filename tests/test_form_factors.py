@@ -11,8 +11,8 @@ from relight.transport.form_factor_sampling import (
     FormFactorError,
     dense_memory_bytes,
     form_factors,
-    point_to_triangle_form_factor,
 )
+from relight.transport.point_to_triangle import point_to_triangle_form_factor
 from tests.triangle_meshes import box, caster_of, grid_square
 
 CLOSED_FORM_RTOL = 0.02

@@ -4,9 +4,8 @@ Scenes rendered by Mitsuba 3 (path tracing, 24 bounces, a ``spot`` light whose p
 intensity and position are in ``truth.json``) are rendered here from their bundle with the true
 light and reflectances: patches, form factors, the patch-averaged direct light, the radiosity
 solve and the view render of the shared modules, nothing fitted to the scene. Compared with
-Mitsuba's photo (:func:`relight.transport.render_view.image_errors`; relative error |a - b| /
-max(b, floor)
-over values above 1% of the photo's 99th percentile):
+Mitsuba's photo (:func:`relight.transport.image_errors.image_errors`; relative error
+|a - b| / max(b, floor) over values above 1% of the photo's 99th percentile):
 
 - per pixel: within ``PIXEL_FACTOR`` x Mitsuba's own noise floor, the same measure between the
   photo and a render of it with another seed;
@@ -30,12 +29,14 @@ import pytest
 
 from relight.core.cameras import load_cameras
 from relight.core.imageio import read_image
+from relight.core.light import Light
 from relight.core.mesh_io import load_polygon_mesh
 from relight.transport.form_factor_sampling import form_factors
+from relight.transport.forward_solution import reflectance_per_patch, solve_forward
+from relight.transport.image_errors import image_errors
 from relight.transport.patch_split import make_patches
 from relight.transport.raycast import RayCaster
-from relight.transport.render_view import image_errors, render_view
-from relight.transport.steps_impl import reflectance_per_patch, solve_forward
+from relight.transport.render_view import render_view
 
 PIXEL_FACTOR = 1.3  # per-pixel error / Mitsuba's noise floor (issue 3)
 BLOCK_TOL = 0.01  # mean relative error of 8x8 block means (issue 3)
@@ -72,6 +73,16 @@ def spot_intensity(truth: dict):
     return intensity
 
 
+class TrueSpot:
+    """The truth's spot as the light's intensity table (world directions; no frame)."""
+
+    def __init__(self, truth: dict) -> None:
+        self.intensity = spot_intensity(truth)
+
+    def intensity_world(self, dir_in_world: np.ndarray, luminaire_from_world) -> np.ndarray:
+        return self.intensity(dir_in_world)
+
+
 def forward_render(root: Path) -> dict:
     """Render a Mitsuba scene's first view with the true light and reflectances."""
     t0 = time.perf_counter()
@@ -83,8 +94,7 @@ def forward_render(root: Path) -> dict:
     mesh = load_polygon_mesh(bundle / manifest["geometry"])
     caster = RayCaster(mesh.vertices, mesh.faces)
     rho = np.array([truth["reflectances"][name] for name in mesh.polygon_names], float)
-    I = spot_intensity(truth)
-    x_L = np.asarray(truth["light_position"], float)
+    light = Light.make(np.asarray(truth["light_position"], float), None, TrueSpot(truth))
     rng = np.random.default_rng(SEED)
 
     # Radiosity with the shared modules: patches, form factors, direct light, solve
@@ -98,22 +108,20 @@ def forward_render(root: Path) -> dict:
         samples_near=SAMPLES_NEAR,
     )
     rho_p = reflectance_per_patch(patches, mesh.polygon_names, rho)
-    fs = solve_forward(patches, ff.F, rho_p, I, x_L, None, caster, rng=rng, tol=1e-6)
+    fs = solve_forward(patches, ff.F, rho_p, light, caster, rng=rng, tol=1e-6)
     sol, ps = fs.report, fs.solution
     t1 = time.perf_counter()
 
     # The view, by final gathering (the default) and by the paper's vertex interpolation
     render = render_view(
-        camera, mesh, caster, rho, I, x_L, None, ps, rng=rng, supersample=SUPERSAMPLE, shadow_rays=1
+        camera, mesh, caster, rho, light, ps, rng=rng, supersample=SUPERSAMPLE, shadow_rays=1
     )
     vertex = render_view(
         camera,
         mesh,
         caster,
         rho,
-        I,
-        x_L,
-        None,
+        light,
         ps,
         rng=rng,
         supersample=SUPERSAMPLE,

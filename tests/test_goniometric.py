@@ -10,8 +10,8 @@ from relight.core.goniometric import (
     GoniometricError,
     angles_from_dir,
     dir_from_angles,
-    frame_from_samples,
 )
+from relight.core.goniometric_fit import beam_aligned_luminaire_from_world, fit_samples
 
 EXACT = 1e-12  # relative: sums of a few hundred float64 terms
 CONTINUITY = 1e-6  # relative: values just either side of the seam / at the poles (the brief's)
@@ -165,11 +165,11 @@ def test_from_table_rejects_bad_tables(gamma, phi, table, match):
 # --- world frame --------------------------------------------------------------------------------
 
 
-def test_frame_from_samples_and_intensity_world():
+def test_beam_aligned_luminaire_from_world_and_intensity_world():
     rng = np.random.default_rng(3)
     axis = np.array([0.27387874606635865, 0.07825107030467397, -0.9585756112322554])
     d = axis + 0.3 * rng.normal(size=(500, 3))
-    r = frame_from_samples(d)
+    r = beam_aligned_luminaire_from_world(d)
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
     assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-12)
     mean = (d / np.linalg.norm(d, axis=1, keepdims=True)).mean(axis=0)
@@ -185,13 +185,13 @@ def test_frame_from_samples_and_intensity_world():
         gon.intensity_world(w, np.diag([1.0, 1.0, -1.0]))
 
 
-def test_frame_from_samples_rejects_no_axis():
+def test_beam_aligned_luminaire_from_world_rejects_no_axis():
     k = np.arange(2000) + 0.5  # Fibonacci sphere: directions all round, no mean direction
     z = 1 - 2 * k / 2000
     t = np.pi * (1 + 5**0.5) * k
     d = np.stack([np.sqrt(1 - z**2) * np.cos(t), np.sqrt(1 - z**2) * np.sin(t), z], axis=1)
     with pytest.raises(GoniometricError, match="no dominant axis"):
-        frame_from_samples(d)
+        beam_aligned_luminaire_from_world(d)
 
 
 # --- fitting from scattered samples -------------------------------------------------------------
@@ -205,10 +205,10 @@ def spot_samples(n: int, max_deg: float, rng: np.random.Generator) -> np.ndarray
     return np.stack([s * np.cos(ph), s * np.sin(ph), -cz], axis=1)
 
 
-def test_from_samples_recovers_spot_where_sampled():
+def test_fit_samples_recovers_spot_where_sampled():
     rng = np.random.default_rng(4)
     d = spot_samples(1500, 80.0, rng)
-    gon = Goniometric.from_samples(d, spot(d))
+    gon = fit_samples(d, spot(d))
     truth = table_of(spot, gon.gamma_deg, gon.phi_deg)
     err = np.abs(gon.rgb - truth).max(axis=2) / SPOT_RGB.max()
     gg = np.broadcast_to(gon.gamma_deg[:, None], err.shape)
@@ -228,12 +228,12 @@ def test_from_samples_recovers_spot_where_sampled():
     assert 0.8 * 2 * np.pi * (1 - np.cos(np.radians(80))) < gon.fit.covered_solid_angle_sr
 
 
-def test_from_samples_fill_is_smooth_and_bounded_across_a_gap():
+def test_fit_samples_fill_is_smooth_and_bounded_across_a_gap():
     rng = np.random.default_rng(5)
     d = spot_samples(800, 60.0, rng)
     d = d[np.abs(np.degrees(np.arctan2(d[:, 1], d[:, 0]))) > 30]  # a 60-degree wedge unsampled
     y = smooth(d)
-    gon = Goniometric.from_samples(d, y)
+    gon = fit_samples(d, y)
     wedge = (np.abs(((gon.phi_deg + 180) % 360) - 180) < 20)[None, :] & (
         (gon.gamma_deg > 20) & (gon.gamma_deg < 55)
     )[:, None]
@@ -242,11 +242,11 @@ def test_from_samples_fill_is_smooth_and_bounded_across_a_gap():
     assert gon.rgb[wedge].min() >= y.min() - 1e-12 and gon.rgb[wedge].max() <= y.max() + 1e-12
 
 
-def test_from_samples_is_exact_for_linear_intensity():
+def test_fit_samples_is_exact_for_linear_intensity():
     rng = np.random.default_rng(6)
     d = spot_samples(2000, 90.0, rng)
     lin = (2.0 + d[:, :1] + 0.5 * d[:, 1:2]) * np.ones((1, 3))
-    gon = Goniometric.from_samples(d, lin, grid=5.0)
+    gon = fit_samples(d, lin, grid=5.0)
     truth = table_of(
         lambda v: (2.0 + v[:, :1] + 0.5 * v[:, 1:2]) * np.ones((1, 3)), gon.gamma_deg, gon.phi_deg
     )
@@ -264,6 +264,6 @@ def test_from_samples_is_exact_for_linear_intensity():
         (np.eye(3), np.ones((3, 3)), np.array([1.0, 0.0, 1.0]), "positive"),
     ],
 )
-def test_from_samples_rejects_bad_input(dirs, rgb, weights, match):
+def test_fit_samples_rejects_bad_input(dirs, rgb, weights, match):
     with pytest.raises(GoniometricError, match=match):
-        Goniometric.from_samples(dirs, rgb, weights=weights)
+        fit_samples(dirs, rgb, weights=weights)

@@ -14,8 +14,14 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from relight.capture import hdr_fusion as hm
-from relight.capture.hdr_fusion import HdrMergeError
+from relight.capture.hdr_align import align_mtb, detect_registration_border
+from relight.capture.hdr_brackets import (
+    HdrMergeError,
+    estimate_black_level,
+    resolve_exposure_times,
+)
+from relight.capture.hdr_response import CameraResponse, calibrate_response, plot_response
+from relight.capture.radiance_map import merge_hdr, merge_hdr_opencv
 from relight.core import imageio
 
 LUMA = np.array([0.2126, 0.7152, 0.0722], dtype=np.float32)
@@ -93,8 +99,8 @@ def synthetic():
 
 def test_synthetic_stack_recovers_radiance_and_response(synthetic, record_property) -> None:
     radiance, images = synthetic
-    response = hm.calibrate_response(images, SYNTH_TIMES)
-    result = hm.merge_hdr(images, SYNTH_TIMES, response)
+    response = calibrate_response(images, SYNTH_TIMES)
+    result = merge_hdr(images, SYNTH_TIMES, response)
     assert result.radiance.shape == radiance.shape and result.radiance.dtype == np.float32
     assert np.isfinite(result.radiance).all()
 
@@ -122,9 +128,9 @@ def test_synthetic_stack_recovers_radiance_and_response(synthetic, record_proper
 
 def test_calibration_is_deterministic(synthetic) -> None:
     _, images = synthetic
-    a = hm.calibrate_response(images, SYNTH_TIMES)
-    b = hm.calibrate_response(images[::-1], SYNTH_TIMES[::-1])
-    np.testing.assert_array_equal(a.curve, hm.calibrate_response(images, SYNTH_TIMES).curve)
+    a = calibrate_response(images, SYNTH_TIMES)
+    b = calibrate_response(images[::-1], SYNTH_TIMES[::-1])
+    np.testing.assert_array_equal(a.curve, calibrate_response(images, SYNTH_TIMES).curve)
     # The order of the brackets doesn't matter (up to float32 SVD round-off where the curve
     # is well constrained).
     np.testing.assert_allclose(a.curve[20:241], b.curve[20:241], rtol=ORDER_RTOL)
@@ -136,9 +142,9 @@ def test_merge_matches_opencv_reference() -> None:
     rng = np.random.default_rng(7)
     grey = synthetic_radiance(40, 60)[:, :, :1].repeat(3, axis=2)
     images = synthetic_brackets(grey, SYNTH_TIMES, rng, noise=0.0)
-    response = hm.calibrate_response(images, SYNTH_TIMES)
-    ours = hm.merge_hdr(images, SYNTH_TIMES, response, black_level=0, saturation_level=255)
-    reference = hm.merge_hdr_opencv(images, SYNTH_TIMES, response)
+    response = calibrate_response(images, SYNTH_TIMES)
+    ours = merge_hdr(images, SYNTH_TIMES, response, black_level=0, saturation_level=255)
+    reference = merge_hdr_opencv(images, SYNTH_TIMES, response)
     assert ours.valid.mean() > 0.9
     np.testing.assert_allclose(ours.radiance[ours.valid], reference[ours.valid], rtol=OPENCV_RTOL)
 
@@ -147,12 +153,12 @@ def test_robertson_merge_formula(synthetic) -> None:
     """The Robertson estimate (sum w t X / sum w t^2) with a good response is as accurate as
     Debevec's. (OpenCV's Robertson *calibration* is poor on this stack: see the report.)"""
     radiance, images = synthetic
-    response = hm.calibrate_response(images, SYNTH_TIMES)
-    result = hm.merge_hdr(images, SYNTH_TIMES, response, method="robertson")
+    response = calibrate_response(images, SYNTH_TIMES)
+    result = merge_hdr(images, SYNTH_TIMES, response, method="robertson")
     assert result.method == "robertson"
     ratio = result.radiance[result.valid] / radiance[result.valid]
     assert np.median(np.abs(ratio / np.median(ratio) - 1)) < SYNTH_MAX_MEDIAN_REL
-    robertson = hm.calibrate_response(images, SYNTH_TIMES, method="robertson")
+    robertson = calibrate_response(images, SYNTH_TIMES, method="robertson")
     assert robertson.method == "robertson" and robertson.lambda_ is None
     assert np.isfinite(robertson.residual_log_rms)
 
@@ -165,8 +171,8 @@ def test_pixels_clipped_in_every_frame_get_flagged_bounds(synthetic) -> None:
         im[-8:, :8] = 0  # a hole: black in every frame
     ignore = np.zeros(images[0].shape[:2], dtype=bool)
     ignore[40:44, 60:64] = True  # masked in every frame
-    response = hm.calibrate_response(images, SYNTH_TIMES, ignore=ignore)
-    result = hm.merge_hdr(images, SYNTH_TIMES, response, ignore=ignore)
+    response = calibrate_response(images, SYNTH_TIMES, ignore=ignore)
+    result = merge_hdr(images, SYNTH_TIMES, response, ignore=ignore)
     assert np.isfinite(result.radiance).all() and result.radiance.min() >= 0
     assert result.saturated[:8, :8].all() and result.black[-8:, :8].all()
     assert not result.valid[:8, :8].any()
@@ -184,12 +190,12 @@ def test_pixels_clipped_in_every_frame_get_flagged_bounds(synthetic) -> None:
 
 def test_log_std_measures_frame_disagreement(synthetic) -> None:
     _, images = synthetic
-    response = hm.calibrate_response(images, SYNTH_TIMES)
-    clean = hm.merge_hdr(images, SYNTH_TIMES, response)
+    response = calibrate_response(images, SYNTH_TIMES)
+    clean = merge_hdr(images, SYNTH_TIMES, response)
     # Lie about one exposure time by a factor 2: frames now disagree by ln 2.
     wrong_times = list(SYNTH_TIMES)
     wrong_times[2] *= 2
-    wrong = hm.merge_hdr(images, wrong_times, response)
+    wrong = merge_hdr(images, wrong_times, response)
     assert clean.rms_log_std < 0.1
     assert wrong.rms_log_std > clean.rms_log_std + 0.1
 
@@ -209,7 +215,7 @@ def test_align_mtb_recovers_a_shift(synthetic) -> None:
         synthetic_brackets(base, times[1:2], rng, noise=0)[0],
         synthetic_brackets(moved, times[2:], rng, noise=0)[0],
     ]
-    alignment = hm.align_mtb(images, reference=1)
+    alignment = align_mtb(images, reference=1)
     assert alignment.shifts[1].tolist() == [0, 0]
     assert alignment.shifts[0].tolist() == [0, 0]
     assert np.abs(alignment.shifts[2]).tolist() == [abs(dx), abs(dy)]
@@ -224,9 +230,9 @@ def test_detect_registration_border() -> None:
     image[:3] = (0, 0, 255)  # fill along the top edge
     image[10:12, 10:12] = (0, 0, 255)  # a blue object inside the picture
     image[15, 0] = (0, 0, 254)  # almost blue: not fill
-    border = hm.detect_registration_border(image)
+    border = detect_registration_border(image)
     assert border[:3].all() and border.sum() == 90
-    assert hm.detect_registration_border(image, edge_connected=False).sum() == 94
+    assert detect_registration_border(image, edge_connected=False).sum() == 94
 
 
 def test_resolve_exposure_times(tmp_path: Path) -> None:
@@ -234,18 +240,18 @@ def test_resolve_exposure_times(tmp_path: Path) -> None:
     without = tmp_path / "b.png"
     imageio.write_png(with_exif, np.zeros((2, 2, 3), np.uint8), exposure_time_s=0.5)
     imageio.write_png(without, np.zeros((2, 2, 3), np.uint8))
-    times = hm.resolve_exposure_times([with_exif, without], [None, 0.25])
+    times = resolve_exposure_times([with_exif, without], [None, 0.25])
     np.testing.assert_allclose(times, [0.5, 0.25])
-    assert hm.resolve_exposure_times([with_exif], [2.0])[0] == 2.0  # the manifest wins
+    assert resolve_exposure_times([with_exif], [2.0])[0] == 2.0  # the manifest wins
     with pytest.raises(HdrMergeError, match="b.png"):
-        hm.resolve_exposure_times([with_exif, without])
+        resolve_exposure_times([with_exif, without])
 
 
 def test_plot_response(synthetic, tmp_path: Path) -> None:
     _, images = synthetic
-    response = hm.calibrate_response(images, SYNTH_TIMES)
+    response = calibrate_response(images, SYNTH_TIMES)
     path = tmp_path / "plots" / "response.png"
-    hm.plot_response(response, path)
+    plot_response(response, path)
     assert imageio.image_size(path)[:2] == (400, 600)
 
 
@@ -258,7 +264,7 @@ def small_stack():
     radiance = synthetic_radiance(24, 32)
     times = [0.25, 1.0, 4.0]
     images = synthetic_brackets(radiance, times, rng)
-    return images, times, hm.calibrate_response(images, times)
+    return images, times, calibrate_response(images, times)
 
 
 @pytest.mark.parametrize(
@@ -292,25 +298,25 @@ def test_degenerate_stacks_raise(small_stack, change, message) -> None:
     images, times, response = small_stack
     images, times = change(images, times)
     with pytest.raises(HdrMergeError, match=message):
-        hm.merge_hdr(images, times, response)
+        merge_hdr(images, times, response)
     with pytest.raises(HdrMergeError, match=message):
-        hm.calibrate_response(images, times)
+        calibrate_response(images, times)
 
 
 def test_bad_arguments_raise(small_stack) -> None:
     images, times, response = small_stack
     with pytest.raises(HdrMergeError, match="ignore mask"):
-        hm.merge_hdr(images, times, response, ignore=np.zeros((3, 3), dtype=bool))
+        merge_hdr(images, times, response, ignore=np.zeros((3, 3), dtype=bool))
     with pytest.raises(HdrMergeError, match="unknown merge method"):
-        hm.merge_hdr(images, times, response, method="mertens")
+        merge_hdr(images, times, response, method="mertens")
     with pytest.raises(HdrMergeError, match="black_level"):
-        hm.merge_hdr(images, times, response, black_level=250)
+        merge_hdr(images, times, response, black_level=250)
     with pytest.raises(HdrMergeError, match="masked everywhere"):
-        hm.calibrate_response(images, times, ignore=np.ones(images[0].shape[:2], dtype=bool))
+        calibrate_response(images, times, ignore=np.ones(images[0].shape[:2], dtype=bool))
     with pytest.raises(HdrMergeError, match="N \\(P - 1\\) > 255"):
-        hm.calibrate_response(images[:2], times[:2], samples=100)
+        calibrate_response(images[:2], times[:2], samples=100)
     with pytest.raises(HdrMergeError, match="non-positive"):
-        hm.CameraResponse(np.zeros((256, 3)), 0.0, "debevec", 1)
+        CameraResponse(np.zeros((256, 3)), 0.0, "debevec", 1)
     assert issubclass(HdrMergeError, ValueError)
 
 
@@ -321,22 +327,22 @@ def test_bad_arguments_raise(small_stack) -> None:
 def memorial(shared_data: Path):
     folder = shared_data / "hdr_brackets" / "memorial_debevec"
     images, times = read_image_list(folder)
-    ignore = np.stack([hm.detect_registration_border(im) for im in images])
+    ignore = np.stack([detect_registration_border(im) for im in images])
     return images, times, ignore, imageio.read_image(folder / "memorial.hdr")
 
 
 def test_memorial_black_level_is_the_film_floor(memorial) -> None:
     images, times, ignore, _ = memorial
     # The scans' shortest exposures read 12 (R), 16 (G), 15 (B) at their low end.
-    assert hm.estimate_black_level(images, times, ignore).tolist() == [17, 21, 20]
+    assert estimate_black_level(images, times, ignore).tolist() == [17, 21, 20]
     assert ignore.any(axis=(1, 2)).sum() == 15  # memorial0065.png has no blue border
 
 
 @pytest.mark.parametrize("method", ["debevec", "robertson"])
 def test_memorial_agrees_with_debevecs_radiance_map(memorial, method, record_property) -> None:
     images, times, ignore, reference = memorial
-    response = hm.calibrate_response(images, times, method=method, ignore=ignore)
-    result = hm.merge_hdr(images, times, response, method=method, ignore=ignore)
+    response = calibrate_response(images, times, method=method, ignore=ignore)
+    result = merge_hdr(images, times, response, method=method, ignore=ignore)
     assert result.radiance.shape == reference.shape
     assert np.isfinite(result.radiance).all()
     # Compare where every channel had a well-exposed frame and memorial.hdr is non-zero.
@@ -355,10 +361,10 @@ def test_memorial_agrees_with_debevecs_radiance_map(memorial, method, record_pro
 def test_taipei_stack_merges(shared_data: Path, record_property) -> None:
     images, times = read_image_list(shared_data / "hdr_brackets" / "taipei_ssarcandy")
     assert len(images) == 10
-    response = hm.calibrate_response(images, times)
+    response = calibrate_response(images, times)
     assert response.monotonic()
     assert (np.diff(response.curve[5:251], axis=0) > 0).all()
-    result = hm.merge_hdr(images, times, response)
+    result = merge_hdr(images, times, response)
     assert np.isfinite(result.radiance).all() and result.radiance.min() >= 0
     assert result.valid.mean() > 0.99
     record_property("taipei_residual_log_rms", response.residual_log_rms)
@@ -370,11 +376,11 @@ def test_example_room_brackets_match_the_rendered_radiance(example_room: Path, r
     bundle = example_room / "bundle"
     view = json.loads((bundle / "scene.json").read_text())["views"][0]
     files = [bundle / e["file"] for e in view["exposures"]]
-    times = hm.resolve_exposure_times(files, [e.get("exposure_time") for e in view["exposures"]])
+    times = resolve_exposure_times(files, [e.get("exposure_time") for e in view["exposures"]])
     images = [imageio.read_ldr_u8(f) for f in files]
     truth = imageio.read_image(bundle / view["hdr"])
-    response = hm.calibrate_response(images, times)
-    result = hm.merge_hdr(images, times, response)
+    response = calibrate_response(images, times)
+    result = merge_hdr(images, times, response)
     assert result.valid.all()
     corr, rel = agreement(result.radiance, truth, result.valid)
     ratio = result.radiance / truth

@@ -1,5 +1,5 @@
-"""Tests of object insertion (stages.insertion, stages.pixel_data, stages.shadow_rays,
-stages.antialias).
+"""Tests of object insertion (relight.insertion: differential rendering, the Pixel Data Array,
+shadow rays, anti-aliasing, and the ``pixel_data`` and ``insert_objects`` stages).
 
 The main test inserts the example room's sphere with the room's TRUE light (truth.json: a
 Mitsuba spot) and TRUE reflectances and compares the composite with Mitsuba's own render of
@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,37 +19,25 @@ import pytest
 import scipy.ndimage as ndi
 import trimesh
 
-import relight.insertion.shadow_rays as shadow_rays_module
+import relight.insertion.shadow_segments as shadow_segments_module
+from relight.core.artifacts.pixel_data import load_pixel_data, save_pixel_data
 from relight.core.cameras import ViewCamera, load_cameras
 from relight.core.goniometric import Goniometric
 from relight.core.imageio import read_image
+from relight.core.light import Isotropic, Light
 from relight.core.mesh_io import PolygonMesh, load_polygon_mesh
-from relight.core.sampling import LightSampler
+from relight.core.sampling import LightSampler, stratified_triangle_points
 from relight.insertion.antialias import SubpixelHits, resolve
-from relight.insertion.differential import (
-    InsertedObject,
-    InsertionError,
-    InsertionSettings,
-    SceneRadiosity,
-    build_instances,
-    insert_objects,
-)
-from relight.insertion.pixel_data_array import (
-    load_pixel_data,
-    pixel_data_from_render,
-    save_pixel_data,
-)
-from relight.insertion.shadow_rays import (
-    LightModel,
-    direct_change,
-    direct_visibility,
-    intensity_toward,
-    light_points,
-    light_sample_index,
-    make_light,
-)
+from relight.insertion.differential import insert_objects
+from relight.insertion.direct_visibility import direct_visibility
+from relight.insertion.indirect_change import SceneRadiosity
+from relight.insertion.inserted_object import InsertedObject, InsertionError, build_instances
+from relight.insertion.pixel_data_array import pixel_data_from_render
+from relight.insertion.request import InsertionSettings
+from relight.insertion.shadow_rays import direct_change
+from relight.insertion.shadow_segments import light_points, light_sample_index
 from relight.transport.direct_light import direct_irradiance
-from relight.transport.form_factor_sampling import form_factors, stratified_triangle_points
+from relight.transport.form_factor_sampling import form_factors
 from relight.transport.indirect import patch_solution
 from relight.transport.patch_split import make_patches
 from relight.transport.radiosity_solver import solve_radiosity
@@ -94,10 +81,8 @@ class ExampleRoom:
     camera: ViewCamera
     mesh: PolygonMesh
     scene: RayCaster
-    intensity: Callable[[np.ndarray], np.ndarray]
-    """The true light's RGB intensity toward world directions (N, 3)."""
-    position: np.ndarray
-    extent: np.ndarray
+    light: Light
+    """The true light (position, the bundle's extent, goniometric and frame; no sampler)."""
     rho_poly: np.ndarray
     """True reflectance (n_polygons, 3) of every polygon."""
     sphere: InsertedObject
@@ -119,9 +104,7 @@ def load_example_room(root: Path) -> ExampleRoom:
         camera=load_cameras(bundle / "cameras")["view0"],
         mesh=mesh,
         scene=RayCaster(mesh.vertices, mesh.faces),
-        intensity=lambda d: gonio.intensity_world(d, frame),
-        position=np.asarray(truth["light_position"], np.float64),
-        extent=np.asarray(manifest["light"]["extent"], np.float64),
+        light=Light.make(truth["light_position"], manifest["light"]["extent"], gonio, frame),
         rho_poly=np.array([truth["reflectances"][n] for n in mesh.polygon_names]),
         sphere=InsertedObject(
             np.asarray(sphere.vertices),
@@ -134,7 +117,7 @@ def load_example_room(root: Path) -> ExampleRoom:
 
 
 def room_radiosity(
-    room: ExampleRoom, light: LightModel, patch_size_m: float, rng: np.random.Generator
+    room: ExampleRoom, light: Light, patch_size_m: float, rng: np.random.Generator
 ) -> SceneRadiosity:
     """The room's radiosity solution (patches of ``patch_size_m``, their form factors and
     direct light, B), as an insertion reads it from the cache."""
@@ -148,7 +131,7 @@ def room_radiosity(
         direct_irradiance(
             x.reshape(-1, 3),
             np.repeat(patches.normals, 4, axis=0),
-            room.intensity,
+            light.intensity_world,
             light.sampler,
             room.scene,
             8,
@@ -166,10 +149,9 @@ def room(example_room):
     """The example room's model with the true light and reflectances, its Pixel Data Array
     and cached radiosity solution, and the sphere to insert."""
     model = load_example_room(example_room)
-    cam, mesh, scene, intensity = model.camera, model.mesh, model.scene, model.intensity
-    position, extent, rho_poly = model.position, model.extent, model.rho_poly
+    cam, mesh, scene, rho_poly = model.camera, model.mesh, model.scene, model.rho_poly
     rng = np.random.default_rng(0)
-    light = make_light(intensity, position, extent, 256, rng)
+    light = model.light.with_sampler(256, rng)
     radiosity = room_radiosity(model, light, PATCH_SIZE_M, rng)
 
     # The Pixel Data Array from the forward renderer
@@ -178,9 +160,7 @@ def room(example_room):
         mesh,
         scene,
         rho_poly,
-        intensity,
-        position,
-        extent,
+        model.light,
         radiosity.solution,
         rng=rng,
         shadow_rays=4,
@@ -188,13 +168,7 @@ def room(example_room):
         ray_offset_m=RAY_OFFSET_M,
     )
     pixel_data = pixel_data_from_render(
-        render,
-        position,
-        extent,
-        shadow_rays=4,
-        ray_offset_m=RAY_OFFSET_M,
-        scene=scene,
-        intensity_fn=intensity,
+        render, model.light, shadow_rays=4, ray_offset_m=RAY_OFFSET_M, scene=scene
     )
     return {
         "camera": cam,
@@ -274,7 +248,7 @@ def test_direct_change_is_the_difference_of_two_direct_renders(room, uniform):
     pd, scene = room["pixel_data"], room["scene"]
     light = room["light"]
     if uniform:
-        light = LightModel(lambda d: np.tile([9.0, 10.0, 11.0], (len(d), 1)), light.sampler)
+        light = dataclasses.replace(light, goniometric=Isotropic((9.0, 10.0, 11.0)))
     idx = np.flatnonzero(np.asarray(pd.valid).ravel())[::7]
     x = np.asarray(pd.point).reshape(-1, 3)[idx]
     n = np.asarray(pd.normal, np.float64).reshape(-1, 3)[idx]
@@ -282,8 +256,8 @@ def test_direct_change_is_the_difference_of_two_direct_renders(room, uniform):
     d = direct_change(x, n, idx, 16, light, inst, scene, RAY_OFFSET_M)
     both = CompositeCaster(scene, inst)
     kw = dict(pixel_index=idx, ray_offset_m=RAY_OFFSET_M)
-    E_with = direct_irradiance(x, n, light.intensity_fn, light.sampler, both, 16, **kw).E
-    E_without = direct_irradiance(x, n, light.intensity_fn, light.sampler, scene, 16, **kw).E
+    E_with = direct_irradiance(x, n, light.intensity_world, light.sampler, both, 16, **kw).E
+    E_without = direct_irradiance(x, n, light.intensity_world, light.sampler, scene, 16, **kw).E
     assert d.changed.sum() > 50
     tol = EXACT_TOL if uniform else SPOT_BOX_TOL * np.abs(E_without).max()
     np.testing.assert_allclose(d.dE, E_with - E_without, rtol=0, atol=tol)
@@ -401,7 +375,7 @@ def test_direct_change_from_a_thread_of_its_own_pool(room):
     x = np.asarray(pd.point).reshape(-1, 3)[idx]
     n = np.asarray(pd.normal, np.float64).reshape(-1, 3)[idx]
     args = (x, n, idx, 16, light, build_instances([room["object"]]), room["scene"], RAY_OFFSET_M)
-    jobs = [shadow_rays_module._POOL.submit(direct_change, *args) for _ in range(2)]
+    jobs = [shadow_segments_module.POOL.submit(direct_change, *args) for _ in range(2)]
     here = direct_change(*args)
     for job in jobs:
         there = job.result(timeout=120)
@@ -450,6 +424,17 @@ def test_pixel_data_round_trip_is_memory_mapped(room, tmp_path):
         np.testing.assert_array_equal(lo_a, lo_b)
 
 
+@dataclasses.dataclass(frozen=True)
+class Scaled:
+    """Another light's goniometric times a factor."""
+
+    base: object
+    factor: float
+
+    def intensity_world(self, dir_in_world, luminaire_from_world):
+        return self.factor * self.base.intensity_world(dir_in_world, luminaire_from_world)
+
+
 def test_kept_light_intensity_serves_only_its_light(room):
     """The Pixel Data Array's intensity toward each pixel is used by an update with the same
     light (the composite then agrees with computing it to float32 round-off) and refused for
@@ -457,20 +442,17 @@ def test_kept_light_intensity_serves_only_its_light(room):
     pd, light = room["pixel_data"], room["light"]
     cand = np.flatnonzero(np.asarray(pd.valid).reshape(-1))[::97]
     kept = pd.light_intensity_for(light, cand)
-    want = intensity_toward(
-        light.intensity_fn, light.sampler.position, np.asarray(pd.point).reshape(-1, 3)[cand]
-    )
+    want = light.intensity_toward(np.asarray(pd.point).reshape(-1, 3)[cand])
     assert kept is not None and kept.dtype == np.float32
     np.testing.assert_allclose(kept, want, rtol=1e-6, atol=1e-9 * np.abs(want).max())
-    brighter = dataclasses.replace(light, intensity_fn=lambda d: 1.5 * light.intensity_fn(d))
+    brighter = dataclasses.replace(light, goniometric=Scaled(light.goniometric, 1.5))
     assert pd.light_intensity_for(brighter, cand) is None
-    moved = make_light(
-        light.intensity_fn,
-        light.sampler.position + [0.0, 0.0, 0.01],
-        light.sampler.extent,
-        16,
-        np.random.default_rng(0),
-    )
+    moved = Light.make(
+        light.position_in_world + [0.0, 0.0, 0.01],
+        light.extent_m,
+        light.goniometric,
+        light.luminaire_from_world,
+    ).with_sampler(16, np.random.default_rng(0))
     assert pd.light_intensity_for(moved, cand) is None
     without = dataclasses.replace(
         pd, arrays={k: v for k, v in pd.arrays.items() if k != "light_intensity"}
@@ -538,14 +520,13 @@ def test_inside_out_mesh_is_turned_outward():
 def test_stage_bodies_write_the_render(room, example_room, tmp_path):
     """``pixel_data`` then ``insert_objects`` on artifacts in the formats the upstream stages
     write: the exported render is the library's composite (same seed, same settings)."""
-    from types import SimpleNamespace
-
-    import relight.insertion.steps  # noqa: F401 (registers the stages)
+    import relight.insertion.insert_objects  # noqa: F401 (registers the stage)
+    import relight.insertion.pixel_data  # noqa: F401 (registers the stage)
+    from relight.core.artifacts.patches import save_patches
+    from relight.core.artifacts.radiosity import save_radiosity
     from relight.core.mesh_io import write_polygon_ply
-    from relight.insertion.steps_impl import run_insert_objects, run_pixel_data
     from relight.pipeline.stage import StageContext, registered_stages
-    from relight.transport.patch_split import save_patches
-    from relight.transport.steps_impl import ForwardSolution, save_radiosity
+    from relight.transport.forward_solution import ForwardSolution
 
     bundle = example_room / "bundle"
     truth = json.loads((example_room / "truth.json").read_text())
@@ -560,7 +541,6 @@ def test_stage_bodies_write_the_render(room, example_room, tmp_path):
             "radiosity",
             "light",
             "materials",
-            "position",
             "view",
             "request",
             "pixel_data",
@@ -590,9 +570,6 @@ def test_stage_bodies_write_the_render(room, example_room, tmp_path):
     )
     materials = {n: truth["reflectances"][n] for n in room["mesh"].polygon_names}
     (d["materials"] / "materials.json").write_text(json.dumps({**materials, "uncertain": {}}))
-    (d["position"] / "light_position.json").write_text(
-        json.dumps({"position": truth["light_position"], "extent": [0.02, 0.02, 0.02]})
-    )
     (d["view"] / "view.json").write_text(json.dumps({"view": "view0"}))
     spec = json.loads((bundle / "scene.json").read_text())["render"]["objects"][0]
     (d["request"] / "objects").mkdir()
@@ -611,20 +588,21 @@ def test_stage_bodies_write_the_render(room, example_room, tmp_path):
         "radiosity": d["radiosity"],
         "light": d["light"],
         "materials": d["materials"],
-        "light_position": d["position"],
     }
     stages_ = registered_stages()
+    spec_pd = stages_["pixel_data"]
     ctx = StageContext(
-        stages_["pixel_data"],
-        SimpleNamespace(shadow_rays=4, block_size=8, indirect="vertex", gather_strata=2, seed=0),
+        spec_pd,
+        spec_pd.params(shadow_rays=4, block_size=8, indirect="vertex", gather_strata=2, seed=0),
         {**common, "view": d["view"]},
         {"pixel_data": d["pixel_data"]},
     )
-    run_pixel_data(ctx)
+    spec_pd.body(ctx)
     assert ctx.figures["bytes_per_pixel"] > 0
+    spec_ins = stages_["insert_objects"]
     ctx = StageContext(
-        stages_["insert_objects"],
-        SimpleNamespace(
+        spec_ins,
+        spec_ins.params(
             adaptive=False,
             adaptive_min_rays=4,
             oracle_rel_stderr=0.02,
@@ -642,7 +620,7 @@ def test_stage_bodies_write_the_render(room, example_room, tmp_path):
         },
         {"render": d["render"]},
     )
-    run_insert_objects(ctx)
+    spec_ins.body(ctx)
     out = read_image(d["render"] / "render.exr")
     for key in (
         "seconds",
@@ -665,13 +643,10 @@ def test_stage_bodies_write_the_render(room, example_room, tmp_path):
 def test_point_light_and_two_objects(room):
     """A point light (no extent: one shadow ray, no sampling error) and two objects, one of
     them a mirrored, scaled copy: the shadows of both appear, the hierarchy finds them."""
-    light = make_light(
-        room["light"].intensity_fn,
-        room["light"].sampler.position,
-        None,
-        16,
-        np.random.default_rng(0),
-    )
+    spot = room["light"]
+    light = Light.make(
+        spot.position_in_world, None, spot.goniometric, spot.luminaire_from_world
+    ).with_sampler(16, np.random.default_rng(0))
     first = room["object"]
     m = np.diag([-0.6, 0.6, 0.6, 1.0])
     m[:3, 3] = [2.9, 1.6, 0.15]

@@ -25,19 +25,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from relight.core.sampling import LightSampler
-from relight.inverse.definitions import ClampCounter
-from relight.inverse.inversion import (
-    InverseOptions,
-    InverseRadiosityError,
-    eq1_intensity,
-    eq2_reflectance,
-    free_fraction,
-    light_geometry,
-    reconstruct,
-)
+from relight.core.sampling import LightSampler, stratified_triangle_points
+from relight.inverse.definitions import ClampCounter, InverseOptions, InverseRadiosityError
+from relight.inverse.inversion import reconstruct
+from relight.inverse.light_geometry import free_fraction, light_geometry
+from relight.inverse.propagation import eq1_intensity, eq2_reflectance
 from relight.transport.direct_light import direct_irradiance
-from relight.transport.form_factor_sampling import form_factors, stratified_triangle_points
+from relight.transport.form_factor_sampling import form_factors
 from relight.transport.patch_split import make_patches
 from relight.transport.radiosity_solver import solve_radiosity
 from relight.transport.raycast import RayCaster
@@ -345,7 +339,7 @@ def invert(patches, caster, ff, measured, position, extent, known, rho_known, rn
         measured.point_offsets,
         measured.points,
         rng=rng,
-        extent=extent,
+        extent_m=extent,
     )
     return reconstruct(
         patches,
@@ -484,11 +478,12 @@ def test_mitsuba_small_room_rendered_here(small_room: Path):
 
 def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     from relight.core.artifacts import light as light_impl
+    from relight.core.artifacts.patches import save_patches
     from relight.core.mesh_io import write_polygon_ply
     from relight.core.photometry_ies import read_ies
+    from relight.inverse.inverse_radiosity import inverse_radiosity
     from relight.inverse.patch_measurement import save_patch_radiosity
     from relight.pipeline.stage import StageContext, registered_stages
-    from relight.transport.patch_split import save_patches
 
     truth = json.loads((example_room / "truth.json").read_text())
     rng = np.random.default_rng(0)
@@ -522,14 +517,7 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     for d in out.values():
         d.mkdir()
     spec = registered_stages()["inverse_radiosity"]
-    params = types.SimpleNamespace(
-        min_lit_fraction=0.5,
-        max_reflectance=0.98,
-        joint_refinement=True,
-        outer_iterations=4,
-        unseen_reflectance=0.7,
-        seed=0,
-    )
+    params = spec.params()
     inputs = {
         "patches": dirs["patches"],
         "patch_radiosity": dirs["pr"],
@@ -539,7 +527,7 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
         "geometry": dirs["geometry"],
     }
     ctx = StageContext(spec, params, inputs, out)
-    light_impl.run_inverse_radiosity(ctx)
+    inverse_radiosity(ctx)
 
     light = json.loads((out["light"] / "light.json").read_text())
     assert light["position"] == truth["light_position"]

@@ -14,14 +14,8 @@ import logging
 import numpy as np
 import pytest
 
-from relight.light.shadow_fit import (
-    LightFit,
-    LightFitError,
-    PositionPrior,
-    ShadowLine,
-    ShadowPlane,
-    fit_light_position,
-)
+from relight.light.shadow_constraints import LightFitError, PositionPrior, ShadowLine, ShadowPlane
+from relight.light.shadow_fit import LightFit, fit_light_position
 
 logger = logging.getLogger(__name__)
 

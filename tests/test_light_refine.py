@@ -1,4 +1,4 @@
-"""Tests of the photometric light refinement (``stages/light_refine.py``).
+"""Tests of the photometric light refinement (``relight/light/refine.py``).
 
 Scenes: the shared Mitsuba example room (its light is 2 of 3 directions determined by its
 visible shadow, see the module docstring), the shipped ``examples/demo-room``, and the
@@ -51,14 +51,15 @@ shadow of a mesh vertex (measured 0.023; unsplit such a pixel can be off by 0.2)
 
 def _scene(root: Path):
     """Cameras, mesh, caster, views, annotation windows, the annotation fit and the truth."""
-    from relight.light.steps_position import _Scene, constraint_candidates, fit_annotations
+    from relight.light.annotation_fit import fit_annotations
+    from relight.light.shadow_annotations import AnnotationScene, constraint_candidates
 
     bundle = root / "bundle"
     spec = json.loads((bundle / "scene.json").read_text())
     mesh = load_polygon_mesh(bundle / spec["geometry"])
     cams = load_cameras(bundle / spec["cameras"])
     light = spec["light"]
-    lines, planes = constraint_candidates(light, _Scene(mesh, cams), 0.5)
+    lines, planes = constraint_candidates(light, AnnotationScene(mesh, cams), 0.5)
     fit = fit_annotations(lines, planes, "huber", 0.5)
     views, windows = [], []
     for view in spec["views"]:

@@ -119,13 +119,23 @@ def look_at_camera(name, position, target, width=96, height=72, fov_deg=80.0) ->
 
 def paint(cam: ViewCamera, mesh: PolygonMesh, radiance: np.ndarray, texture: float = 0.0):
     """The photograph of a room whose polygon k shows ``radiance[k]`` (checker-textured by
-    +-``texture`` in 5 cm squares), by primary rays."""
+    +-``texture`` in 5 cm squares), by primary rays.
+
+    The checker is painted on each surface: its squares count along the two world axes in the
+    (axis-aligned) polygon's plane only. The axis along the normal is left out because every
+    polygon of these rooms lies on a multiple of 5 cm, where ``floor`` of that coordinate is
+    decided by the sign of the hit point's float32 round-off: the texture would be chosen by
+    the ray caster's last bits (Embree 2 and 4 differ in 13 % of the pixels) instead of the
+    surface, and need not average out."""
     o, d = cam.pixel_rays(cam.pixel_centers())
     hits = RayCaster(mesh.vertices, mesh.faces).intersect(o, d)
     img = radiance[mesh.face_polygon[hits.prim_id]]
     if texture:
-        x = hits.points(o, d)
-        checker = (np.floor(x / 0.05).astype(int).sum(axis=1) % 2) * 2 - 1
+        square = np.floor(hits.points(o, d) / 0.05).astype(int)
+        corners = mesh.vertices[mesh.faces[hits.prim_id]]
+        normal = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        square[np.arange(len(square)), np.abs(normal).argmax(axis=1)] = 0
+        checker = (square.sum(axis=1) % 2) * 2 - 1
         img = img * (1 + texture * checker)[:, None]
     return img.reshape(cam.height, cam.width, 3).astype(np.float32)
 

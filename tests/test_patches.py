@@ -1,4 +1,4 @@
-"""Tests of stages.patches: patch meshing, vertex interpolation, save/load."""
+"""Tests of the patches: patch meshing, vertex interpolation, save/load."""
 
 from __future__ import annotations
 
@@ -8,16 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from relight.core.artifacts.patches import PatchError, Patches, load_patches, save_patches
 from relight.core.mesh_io import PolygonMesh, load_polygon_mesh
-from relight.transport.patch_split import (
-    PatchError,
-    Patches,
-    interpolate_at,
-    load_patches,
-    make_patches,
-    save_patches,
-    vertex_radiosity,
-)
+from relight.transport.patch_interpolation import interpolate_at, vertex_radiosity
+from relight.transport.patch_split import make_patches
 from relight.transport.raycast import RayCaster
 
 AREA_RTOL = 1e-12  # per-polygon area: the grid cut is exact up to rounding

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.interpolate import RegularGridInterpolator
 
-from relight.core.goniometric import Goniometric, PhotometricTable, dir_from_angles
+from relight.core.goniometric import Goniometric, dir_from_angles
+from relight.core.photometry import PhotometricTable
 from relight.core.photometry_ies import IESFormatError, parse_ies, read_ies, write_ies
 from relight.core.photometry_ldt import LDTFormatError, parse_ldt, read_ldt, write_ldt
 

@@ -1,4 +1,4 @@
-"""Tests of stages.raycast (Embree) against stages.raycast_numpy (brute-force twin)."""
+"""Tests of relight.transport.raycast (Embree) against raycast_numpy (brute-force twin)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,12 @@ import pytest
 import trimesh
 
 from relight.transport import raycast
+from relight.transport.ray_batches import Hits, RayCastError
 from relight.transport.raycast import (
     PARALLEL_MIN_RAYS,
     CompositeCaster,
-    Hits,
     ObjectInstance,
     RayCaster,
-    RayCastError,
     offset_origins,
 )
 from relight.transport.raycast_numpy import NumpyRayCaster

@@ -12,17 +12,15 @@ import math
 import numpy as np
 import pytest
 
-from relight.capture.camera_reconstruction import (
+from relight.capture.colmap_model import project_points, view_cameras
+from relight.capture.colmap_sfm import (
     ReconstructionError,
     SfmOptions,
     feature_image,
-    floor_frame,
-    project_points,
     run_sfm,
-    triangulate_tracks,
-    view_cameras,
     write_feature_images,
 )
+from relight.capture.floor_frame import floor_frame
 from relight.capture.markers import (
     ScaleError,
     aruco_dictionary,
@@ -31,6 +29,7 @@ from relight.capture.markers import (
     scale_from_markers,
     surface_point_from_pixel,
 )
+from relight.capture.track_triangulation import triangulate_tracks
 from relight.core.cameras import ViewCamera, load_cameras
 from relight.pipeline.stage import StageContext, StageFailure, registered_stages
 from tests.multiview_scene import (
@@ -123,7 +122,7 @@ def test_distance_gives_metric_scale_and_floor_gives_up(scene, staged):
 
 
 def test_blank_view_is_reported_by_name(scene, with_blank):
-    from relight.capture.steps_recon import require_registered
+    from relight.capture.reconstruct_cameras import require_registered
 
     print(f"\nunregistered: {with_blank.unregistered}")
     assert sorted(with_blank.registered) == sorted(scene.views)
@@ -180,7 +179,7 @@ def test_aruco_markers_give_metric_scale(scene, with_blank, tmp_path):
 
 def _camera_ctx(scene, root, scale):
     import relight.dag  # noqa: F401
-    from relight.capture.steps import ReconstructCamerasParams
+    from relight.capture.reconstruct_cameras import ReconstructCamerasParams
 
     inputs = stage_inputs(root, scene, scale)
     (root / "out").mkdir()
@@ -201,10 +200,10 @@ def _camera_ctx(scene, root, scale):
     ],
 )
 def test_bad_scale_is_refused_first(scene, tmp_path, scale, message):
-    from relight.capture.steps_recon import run_reconstruct_cameras
+    from relight.capture.reconstruct_cameras import reconstruct_cameras
 
     with pytest.raises(StageFailure, match=message):
-        run_reconstruct_cameras(_camera_ctx(scene, tmp_path, scale))
+        reconstruct_cameras(_camera_ctx(scene, tmp_path, scale))
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,3 +320,33 @@ def test_floor_frame_puts_the_floor_at_zero():
     new_floor = frame.sim.apply(floor @ tilt.T)
     assert np.abs(new_floor[:, 2]).max() < 1e-2
     assert frame.sim.apply(centers)[:, 2] == pytest.approx(1.5, abs=1e-2)
+
+
+def test_every_parameter_reaches_colmap():
+    """The parameters COLMAP reads are the stage's declared fields, with the camera models
+    the pipeline can load as the only choices."""
+    from typing import get_args
+
+    from relight.capture.reconstruct_cameras import (
+        CameraModel,
+        ReconstructCamerasParams,
+        _sfm_options,
+    )
+    from relight.core.cameras import SUPPORTED_MODELS
+
+    assert set(get_args(CameraModel)) == set(SUPPORTED_MODELS)
+    p = ReconstructCamerasParams(
+        max_image_size=800,
+        max_num_features=1000,
+        peak_threshold=0.002,
+        matcher="sequential",
+        camera_model="PINHOLE",
+        shared_intrinsics=False,
+        seed=3,
+    )
+    options = _sfm_options(p)
+    for name in ("max_image_size", "max_num_features", "peak_threshold", "matcher", "seed"):
+        assert getattr(options, name) == getattr(p, name)
+    assert (options.camera_model, options.shared_intrinsics) == ("PINHOLE", False)
+    with pytest.raises(ValueError, match="camera_model"):
+        ReconstructCamerasParams(camera_model="FISHEYE")

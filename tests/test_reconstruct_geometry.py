@@ -12,13 +12,11 @@ import math
 import numpy as np
 import pytest
 
-from relight.capture.room_geometry import (
-    GeometryError,
-    reconstruct_polygons,
-    segment_planes,
-)
+from relight.capture.planes import GeometryError, segment_planes
+from relight.capture.room_polygons import reconstruct_polygons
 from relight.core.cameras import load_cameras
 from relight.core.mesh_io import load_polygon_mesh
+from relight.core.mesh_repair import RepairOptions
 from relight.pipeline.stage import StageContext, StageFailure, registered_stages
 from tests.multiview_scene import (
     distance_scale,
@@ -43,8 +41,10 @@ def scene(tmp_path_factory):
 
 def _run_geometry(scene, cameras, root, **params):
     import relight.dag  # noqa: F401
-    from relight.capture.steps import ReconstructGeometryParams
-    from relight.capture.steps_recon import run_reconstruct_geometry
+    from relight.capture.reconstruct_geometry import (
+        ReconstructGeometryParams,
+        reconstruct_geometry,
+    )
 
     inputs = stage_inputs(root, scene, None)
     inputs = {"hdr": inputs["hdr"], "views": inputs["views"], "cameras": cameras}
@@ -53,7 +53,7 @@ def _run_geometry(scene, cameras, root, **params):
     ctx = StageContext(
         spec, ReconstructGeometryParams(**params), inputs, {"geometry.source": root / "geometry"}
     )
-    run_reconstruct_geometry(ctx)
+    reconstruct_geometry(ctx)
     return load_polygon_mesh(root / "geometry" / "mesh.ply"), ctx.figures
 
 
@@ -154,17 +154,22 @@ def _box_points(rng, size=(4.0, 3.0, 2.5), per_face=600, noise=0.004):
     return pts + rng.normal(0, noise, pts.shape)
 
 
-def test_box_with_table_and_object():
-    rng = np.random.default_rng(4)
+def _room_with_table_and_ball(rng):
+    """Points of the box room, a table top at 0.8 m (a surface) and a ball of 0.3 m radius
+    (an object), and their observers."""
     room = _box_points(rng)
-    # A table top at 0.8 m (a surface) and a ball of 0.3 m radius (an object)
     table = np.column_stack(
         [rng.uniform(1.0, 2.0, 400), rng.uniform(1.0, 1.8, 400), np.full(400, 0.8)]
     )
     ball = rng.normal(size=(400, 3))
     ball = ball / np.linalg.norm(ball, axis=1, keepdims=True) * 0.3 + [3.0, 2.0, 1.5]
     points = np.concatenate([room, table, ball])
-    observers = np.broadcast_to([2.0, 1.5, 1.4], points.shape)
+    return points, np.broadcast_to([2.0, 1.5, 1.4], points.shape)
+
+
+def test_box_with_table_and_object():
+    rng = np.random.default_rng(4)
+    points, observers = _room_with_table_and_ball(rng)
     result = reconstruct_polygons(
         points, observers, np.array([0, 0, 1.0]), distance_m=0.02, min_points=100, rng=rng
     )
@@ -187,6 +192,32 @@ def test_box_with_table_and_object():
             assert (n @ poly.normal > 0).all(), poly.name
         else:
             assert (np.einsum("ij,ij->i", n, tri.mean(axis=1) - hull.mean(axis=0)) > 0).all()
+
+
+def test_object_meshes_are_cleaned_and_simplified():
+    """The object's convex hull is a clean mesh (the repair changes nothing); with a face
+    budget it is simplified to it, still around the ball and wound outward."""
+    up = np.array([0, 0, 1.0])
+    for options, budget in (
+        (RepairOptions(merge_distance=1e-6), None),
+        (RepairOptions(max_faces=100), 100),
+    ):
+        rng = np.random.default_rng(4)
+        points, observers = _room_with_table_and_ball(rng)
+        result = reconstruct_polygons(
+            points, observers, up, distance_m=0.02, min_points=100, rng=rng, repair=options
+        )
+        ball = {p.name: p for p in result.polygons}["object_0"]
+        print(f"\n{ball.repair}")
+        assert ball.repair is not None and ball.repair.faces_out == len(ball.faces)
+        if budget is None:
+            assert not ball.repair.changed
+        else:
+            assert ball.repair.simplified_faces > 0 and len(ball.faces) <= budget
+        assert np.linalg.norm(ball.vertices.mean(axis=0) - [3.0, 2.0, 1.5]) < 0.05
+        tri = ball.vertices[ball.faces]
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        assert (np.einsum("ij,ij->i", n, tri.mean(axis=1) - [3.0, 2.0, 1.5]) > 0).all()
 
 
 def test_open_room_is_reported_and_too_few_points_refused():

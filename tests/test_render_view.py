@@ -1,4 +1,4 @@
-"""Tests of stages.render_view and stages.indirect against closed forms.
+"""Tests of relight.transport.render_view, indirect and final_gather against closed forms.
 
 - A point light over a large plane: the plane shows exactly L = rho/pi I cos(theta) / r^2 and
   no indirect light (nothing else to see).
@@ -16,25 +16,18 @@ import numpy as np
 import pytest
 
 from relight.core.cameras import ViewCamera
+from relight.core.light import Isotropic, Light
 from relight.core.mesh_io import PolygonMesh
+from relight.transport.direct_light import DirectModel, DirectResult
+from relight.transport.final_gather import GatherLight, gather_indirect
 from relight.transport.form_factor_sampling import form_factors
-from relight.transport.indirect import (
-    GatherLight,
-    IndirectError,
-    PatchSolution,
-    gather_indirect,
-    patch_solution,
-)
+from relight.transport.image_errors import ImageCompareError, image_errors
+from relight.transport.indirect import IndirectError, PatchSolution, patch_solution
 from relight.transport.patch_split import make_patches
 from relight.transport.radiosity_solver import solve_radiosity
 from relight.transport.raycast import RayCaster
-from relight.transport.render_view import (
-    DirectModel,
-    DirectResult,
-    RenderError,
-    image_errors,
-    render_view,
-)
+from relight.transport.render_view import render_view
+from relight.transport.view_samples import RenderError
 
 PLANE_RTOL = 1e-5  # point light over a plane: float32 hit points only
 BOX_RHO = 0.6
@@ -111,9 +104,16 @@ def box_mesh(size: float = 1.0) -> PolygonMesh:
     return mesh
 
 
-def isotropic(rgb):
-    rgb = np.asarray(rgb, float)
-    return lambda d: np.broadcast_to(rgb, (len(d), 3)).copy()
+def isotropic(rgb, position, extent=None) -> Light:
+    """A light of the same RGB intensity in every direction at ``position`` (box ``extent``)."""
+    return Light.make(position, extent, Isotropic(tuple(float(c) for c in rgb)))
+
+
+class NanIntensity:
+    """An intensity table that gives NaN in every direction (a broken light)."""
+
+    def intensity_world(self, dir_in_world, luminaire_from_world):
+        return np.full((len(dir_in_world), 3), np.nan)
 
 
 def uniform_field(E: float) -> DirectModel:
@@ -141,9 +141,7 @@ def test_point_light_over_plane_is_I_cos_over_r2():
         mesh,
         caster,
         rho,
-        isotropic(I0),
-        x_L,
-        None,
+        isotropic(I0, x_L),
         None,
         rng=np.random.default_rng(1),
         shadow_rays=4,
@@ -180,9 +178,7 @@ def test_plane_gathers_no_indirect_light_and_box_light_is_within_its_error():
         mesh,
         caster,
         rho,
-        isotropic([1.0, 1.0, 1.0]),
-        x_L,
-        extent,
+        isotropic([1.0, 1.0, 1.0], x_L, extent),
         sol,
         rng=np.random.default_rng(2),
         shadow_rays=16,
@@ -213,9 +209,7 @@ def test_pixels_that_see_nothing_are_zero_and_masked():
         mesh,
         caster,
         np.array([[0.5, 0.5, 0.5]]),
-        isotropic([1, 1, 1]),
-        np.array([0.0, 0.0, 0.5]),
-        None,
+        isotropic([1, 1, 1], np.array([0.0, 0.0, 0.5])),
         None,
         rng=np.random.default_rng(0),
         supersample=2,
@@ -284,12 +278,9 @@ def test_closed_box_renders_B_over_pi(box_solution, method, secondary, interpola
         mesh,
         caster,
         rho,
-        isotropic([0, 0, 0]),
-        np.zeros(3),
-        None,
+        uniform_field(BOX_E),
         sol,
         rng=np.random.default_rng(3),
-        light=uniform_field(BOX_E),
         indirect=method,
         secondary=secondary,
         gather_interpolation=interpolation,
@@ -356,7 +347,7 @@ def test_buffers_reproduce_the_radiance_and_rendering_is_deterministic(box_solut
     x_L = np.array([0.5, 0.5, 0.9])
     kw = dict(rng=np.random.default_rng(7), supersample=2, shadow_rays=4, gather_strata=3)
     ext = np.array([0.05, 0.05, 0.02])
-    r = render_view(cam, mesh, caster, rho, isotropic([1, 2, 3]), x_L, ext, sol, **kw)
+    r = render_view(cam, mesh, caster, rho, isotropic([1, 2, 3], x_L, ext), sol, **kw)
     s = 2
     assert r.hit.shape == (cam.height * s, cam.width * s)
     assert r.point.shape == r.E_direct.shape == (cam.height * s, cam.width * s, 3)
@@ -369,9 +360,7 @@ def test_buffers_reproduce_the_radiance_and_rendering_is_deterministic(box_solut
         mesh,
         caster,
         rho,
-        isotropic([1, 2, 3]),
-        x_L,
-        ext,
+        isotropic([1, 2, 3], x_L, ext),
         sol,
         **{**kw, "rng": np.random.default_rng(7)},
     )
@@ -381,9 +370,7 @@ def test_buffers_reproduce_the_radiance_and_rendering_is_deterministic(box_solut
         mesh,
         caster,
         rho,
-        isotropic([1, 2, 3]),
-        x_L,
-        ext,
+        isotropic([1, 2, 3], x_L, ext),
         sol,
         **{**kw, "rng": np.random.default_rng(8)},
     )
@@ -395,7 +382,7 @@ def test_bad_input_is_rejected_with_clear_errors(box_solution):
     caster = RayCaster(mesh.vertices, mesh.faces)
     cam = camera_at([0.5, 0.2, 0.45], [0.3, 1.0, 0.1], [0, 0, 1])
     rho = np.full((6, 3), 0.5)
-    args = (isotropic([1, 1, 1]), np.array([0.5, 0.5, 0.9]), None, sol)
+    args = (isotropic([1, 1, 1], np.array([0.5, 0.5, 0.9])), sol)
     rng = np.random.default_rng(0)
     with pytest.raises(RenderError, match="reflectance_per_polygon must be"):
         render_view(cam, mesh, caster, rho[:5], *args, rng=rng)
@@ -410,7 +397,7 @@ def test_bad_input_is_rejected_with_clear_errors(box_solution):
         render_view(cam, mesh, caster, rho, *args, rng=rng, indirect="photon")
     with pytest.raises(RenderError, match=">= 1"):
         render_view(cam, mesh, caster, rho, *args, rng=rng, supersample=0)
-    nan_light = lambda d: np.full((len(d), 3), np.nan)  # noqa: E731
+    nan_light = Light.make(np.array([0.5, 0.5, 0.9]), None, NanIntensity())
     with pytest.raises(ValueError, match="NaN"):
         render_view(cam, mesh, caster, rho, nan_light, *args[1:], rng=rng)
     B = sol.B.copy()
@@ -438,7 +425,7 @@ def test_image_errors_measures_relative_error_robustly():
     mask = np.zeros((16, 16), bool)
     mask[:8, :8] = True
     assert image_errors(img, ref, mask=mask).masked_blocks == 1
-    with pytest.raises(RenderError, match="black"):
+    with pytest.raises(ImageCompareError, match="black"):
         image_errors(img, np.zeros_like(ref))
 
 
@@ -467,12 +454,14 @@ def test_radiosity_and_rerender_stage_bodies(box_solution, tmp_path):
     from types import SimpleNamespace
 
     import relight.dag  # noqa: F401
+    from relight.core.artifacts.patches import save_patches
+    from relight.core.artifacts.radiosity import load_radiosity
     from relight.core.goniometric import Goniometric
     from relight.core.imageio import read_image, write_exr
     from relight.core.mesh_io import write_polygon_ply
     from relight.pipeline.stage import StageContext, registered_stages
-    from relight.transport.patch_split import save_patches
-    from relight.transport.steps_impl import load_radiosity, run_radiosity, run_rerender_check
+    from relight.transport.radiosity import radiosity as run_radiosity
+    from relight.transport.rerender_check import rerender_check as run_rerender_check
 
     mesh, sol, ff = box_solution
     rho = {name: [0.3 + 0.1 * k, 0.5, 0.4] for k, name in enumerate(mesh.polygon_names)}
@@ -550,9 +539,7 @@ def test_radiosity_and_rerender_stage_bodies(box_solution, tmp_path):
         mesh,
         caster,
         rho_poly,
-        lambda v: gonio.intensity_world(v, np.eye(3)),
-        np.array(x_L),
-        None,
+        Light.make(np.array(x_L), None, gonio),
         stored,
         rng=np.random.default_rng(9),
         gather_strata=12,
@@ -596,12 +583,9 @@ def test_inserted_object_is_shaded_with_its_albedo_and_normals(box_solution):
         mesh,
         caster,
         rho,
-        isotropic([0, 0, 0]),
-        np.zeros(3),
-        None,
+        uniform_field(BOX_E),
         sol,
         rng=np.random.default_rng(3),
-        light=uniform_field(BOX_E),
         object_reflectance=albedo,
     )
     on_obj = r.geom_id == 1

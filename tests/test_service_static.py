@@ -37,7 +37,8 @@ postgres_admin = harness.postgres_admin
 def test_checked_in_openapi_matches_the_app():
     checked_in = json.loads((REPO / "docs" / "openapi.json").read_text())
     assert checked_in == json.loads(json.dumps(openapi_document())), (
-        "docs/openapi.json is stale: run `python -m service.server openapi docs/openapi.json`"
+        "docs/openapi.json is stale: "
+        "run `python -m relight.service.server openapi docs/openapi.json`"
     )
     ids = [op["operationId"] for path in checked_in["paths"].values() for op in path.values()]
     assert len(ids) == len(set(ids)) == 20
@@ -59,12 +60,11 @@ def _schema_diff(url: str) -> list:
 
 
 def test_migrations_build_the_models_schema_on_sqlite(tmp_path):
-    from alembic.config import Config
     from alembic.script import ScriptDirectory
 
-    cfg = Config(str(REPO / "alembic.ini"))
-    assert ScriptDirectory.from_config(cfg).get_current_head() == db_mod.HEAD_REVISION
     url = f"sqlite:///{tmp_path / 'm.db'}"
+    cfg = db_mod.alembic_config(url)
+    assert ScriptDirectory.from_config(cfg).get_current_head() == db_mod.HEAD_REVISION
     assert _schema_diff(url) == []
     assert db_mod.current_revision(url) == db_mod.HEAD_REVISION
     with Database(url).engine.connect() as conn:

@@ -1,4 +1,4 @@
-"""Tests of stages.shafts: Haines-Wallace shafts and the pixel-shaft hierarchy.
+"""Tests of relight.insertion's shafts: Haines-Wallace shafts and the pixel-shaft hierarchy.
 
 The hierarchy is checked against a brute-force pass over every pixel of the example room:
 a pixel's direct light can change only if one of its shadow rays to the light's box meets the
@@ -13,15 +13,10 @@ import trimesh
 
 from relight.core.cameras import load_cameras
 from relight.core.mesh_io import load_polygon_mesh
-from relight.insertion.shafts import (
-    ShaftError,
-    boxes_outside,
-    build_hierarchy,
-    make_shafts,
-    query_hierarchy,
-    scene_free_pixels,
-    triangles_outside,
-)
+from relight.insertion.scene_free import scene_free_pixels
+from relight.insertion.shaft_hierarchy import build_hierarchy
+from relight.insertion.shaft_query import query_hierarchy
+from relight.insertion.shafts import ShaftError, boxes_outside, make_shafts, triangles_outside
 from relight.transport.raycast import RayCaster, offset_origins
 
 RAY_OFFSET_M = 1e-4  # shadow-ray origins leave the surface by this much

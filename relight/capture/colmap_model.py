@@ -5,23 +5,26 @@
 pycolmap 4.2's own projection fails), :func:`view_observations` (the points one view sees) and
 :func:`points_with_observers` (every point with the mean centre of the cameras seeing it);
 :class:`Similarity` and :func:`apply_similarity` move the model into metres and onto the floor
-(:mod:`relight.capture.markers`, :mod:`relight.capture.floor_frame`); :func:`write_model` writes it
-as a COLMAP
-text model. Making the model is :mod:`relight.capture.colmap_sfm`'s job.
+(:mod:`relight.capture.markers`, :mod:`relight.capture.floor_frame`); :func:`write_model` writes
+it as a COLMAP text model. Making the model is :mod:`relight.capture.colmap_sfm`'s job.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from relight.capture.colmap_sfm import ReconstructionError
 from relight.core.cameras import ViewCamera
 
+if TYPE_CHECKING:
+    import pycolmap
 
-def view_cameras(reconstruction) -> dict[str, ViewCamera]:
+
+def view_cameras(reconstruction: pycolmap.Reconstruction) -> dict[str, ViewCamera]:
     """Every registered image of a pycolmap reconstruction as a :class:`ViewCamera`."""
     cams = {}
     for image_id in reconstruction.reg_image_ids():
@@ -68,7 +71,9 @@ def project_points(
     return pixels, depth
 
 
-def view_observations(reconstruction, name: str) -> tuple[np.ndarray, np.ndarray]:
+def view_observations(
+    reconstruction: pycolmap.Reconstruction, name: str
+) -> tuple[np.ndarray, np.ndarray]:
     """The reconstructed points seen in image ``name``: pixels (M, 2) and points (M, 3)."""
     image = reconstruction.find_image_with_name(name)
     if image is None:
@@ -81,7 +86,9 @@ def view_observations(reconstruction, name: str) -> tuple[np.ndarray, np.ndarray
     return np.asarray(pixels, float).reshape(-1, 2), np.asarray(points, float).reshape(-1, 3)
 
 
-def points_with_observers(reconstruction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def points_with_observers(
+    reconstruction: pycolmap.Reconstruction,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """All 3D points: positions (N, 3), mean centre of the cameras seeing each (N, 3), and
     reprojection errors (N,) pixels."""
     centers = {
@@ -119,7 +126,7 @@ class Similarity:
         return self.scale * np.asarray(points) @ self.R_new_from_old.T + self.t_new_from_old
 
 
-def apply_similarity(reconstruction, sim: Similarity) -> None:
+def apply_similarity(reconstruction: pycolmap.Reconstruction, sim: Similarity) -> None:
     """Transform a pycolmap reconstruction in place (poses and points)."""
     import pycolmap
 
@@ -128,7 +135,7 @@ def apply_similarity(reconstruction, sim: Similarity) -> None:
     reconstruction.transform(pycolmap.Sim3d(float(sim.scale), rotation, t))
 
 
-def write_model(reconstruction, out_dir: Path) -> None:
+def write_model(reconstruction: pycolmap.Reconstruction, out_dir: Path) -> None:
     """Write a COLMAP text model (``cameras.txt``, ``images.txt``, ``points3D.txt``, and the
     rig and frame files COLMAP 3.12+ adds)."""
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,13 +1,12 @@
 """Structure from motion by COLMAP (pycolmap, CPU): photos in, a model with camera poses out.
 
-Steps 1-2 of :mod:`relight.capture.camera_reconstruction`: every photo's 8-bit feature image
+Steps 1-2 of :mod:`relight.capture.reconstruct_cameras`: every photo's 8-bit feature image
 (:func:`feature_image`, :func:`write_feature_images`), SIFT extraction and verified matching
 into a COLMAP database (:func:`extract_and_match`), incremental mapping that keeps the model
 with the most registered images (:func:`run_sfm`), and what the database says of each image
 (features, verified pairs: why one did not register, :func:`database_stats`) and of the
-matches (:func:`read_matches`, for :mod:`relight.capture.track_triangulation`). This is the module
-that
-drives pycolmap's pipeline; reading the model it makes into arrays is
+matches (:func:`read_matches`, for :mod:`relight.capture.track_triangulation`). This is the
+module that drives pycolmap's pipeline; reading the model it makes into arrays is
 :mod:`relight.capture.colmap_model`'s job.
 """
 

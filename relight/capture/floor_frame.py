@@ -1,7 +1,7 @@
 """Up: the floor of a metric point cloud, and the world frame that stands on it.
 
-Step 4 of :mod:`relight.capture.camera_reconstruction`. Among the RANSAC planes of the points
-(:func:`relight.capture.room_geometry.segment_planes`) whose normals lie within
+Step 4 of :mod:`relight.capture.reconstruct_cameras`. Among the RANSAC planes of the points
+(:func:`relight.capture.planes.segment_planes`) whose normals lie within
 :data:`FLOOR_MAX_TILT_DEG` of the cameras' mean "up" (minus their image y axes) and that have
 the cameras above them, the lowest large one is the floor; :func:`floor_frame` returns the
 rigid transform that puts it at z = 0 with +z up into the room and x along the largest wall's
@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from relight.capture.colmap_model import Similarity
+from relight.capture.planes import segment_planes
 
 log = logging.getLogger(__name__)
 
@@ -65,8 +66,6 @@ def floor_frame(
     distance_m : plane inlier distance, metres
     min_points : smallest plane considered, points
     """
-    from relight.capture.room_geometry import segment_planes
-
     up = -np.mean(R_cam_from_world[:, 1], axis=0)
     if np.linalg.norm(up) < 0.3:
         log.warning("cameras disagree on which way is up: no floor alignment")

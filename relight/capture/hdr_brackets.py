@@ -1,15 +1,16 @@
 """Exposure bracket stacks: the limits, checks and weights an HDR fit and merge share.
 
 Both the camera response fit (:mod:`relight.capture.hdr_response`) and the merge
-(:mod:`relight.capture.hdr_fusion`) start from the same stack and must read it the same way: uint8
-RGB
-frames of one size with distinct positive exposure times (:func:`validate_stack`), masks of
-pixels to ignore (:func:`ignore_stack`), the code values that carry no information (at or below
-the black level, at or above the saturation level), the hat weights between them
+(:mod:`relight.capture.radiance_map`) start from the same stack and must read it the same way:
+uint8 RGB frames of one size with distinct positive exposure times (:func:`validate_stack`),
+masks of pixels to ignore (:func:`ignore_stack`), the code values that carry no information (at
+or below the black level, at or above the saturation level), the hat weights between them
 (:func:`hat_weights`) and the black level itself, fixed or above the stack's floor
-(:func:`estimate_black_level`, :func:`resolve_black_levels`). The exposure times of bracket
+(:func:`estimate_black_level`, :func:`resolve_black_levels`), all four at once
+(:func:`check_stack`). The exposure times of bracket
 files (manifest, else EXIF) are here too (:func:`resolve_exposure_times`). The conventions
-(code values ``Z``, times in seconds, relative radiance) are in :mod:`relight.capture.hdr_fusion`.
+(code values ``Z``, times in seconds, relative radiance) are in
+:mod:`relight.capture.radiance_map`.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import logging
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -179,6 +181,39 @@ def resolve_black_levels(
             f"{saturation_level}"
         )
     return black
+
+
+@dataclass(frozen=True)
+class CheckedStack:
+    """A bracket stack as the fit and the merge read it (:func:`check_stack`).
+
+    Attributes
+    ----------
+    times : float64 (P,), exposure times, seconds
+    ignore : bool (P, H, W), pixels each frame gives no weight
+    black_level : int (3,), per channel
+    """
+
+    times: np.ndarray
+    ignore: np.ndarray
+    black_level: np.ndarray
+
+
+def check_stack(
+    images: Sequence[np.ndarray],
+    times: Sequence[float],
+    ignore: np.ndarray | None,
+    black_level: BlackLevel,
+    saturation_level: int,
+) -> CheckedStack:
+    """Check a stack (:func:`validate_stack`), broadcast its ignore mask, resolve its black
+    level and make sure some pixel is well exposed; raises HdrMergeError."""
+    t = validate_stack(images, times)
+    height, width = np.shape(images[0])[:2]
+    mask = ignore_stack(ignore, len(images), (height, width))
+    black = resolve_black_levels(black_level, saturation_level, images, t, ignore)
+    check_exposed(images, int(black.min()), saturation_level)
+    return CheckedStack(t, mask, black)
 
 
 # --------------------------------------------------------------------------------------------

@@ -6,7 +6,7 @@ locations spread over the brightness range in smooth regions, packs them into th
 OpenCV reads in full (so that it fits exactly them), fills code values the fit never saw,
 normalises the curve to ``curve[128] = 1`` and measures the fit's log residual on the same
 pixels; :class:`CameraResponse` holds the result, :func:`plot_response` draws it. Apart from
-the merge (:mod:`relight.capture.hdr_fusion`) because a response is fitted once per camera (the
+the merge (:mod:`relight.capture.radiance_map`) because a response is fitted once per camera (the
 ``hdr_merge`` stage fits it on one view's stack) and every merge takes it as given.
 """
 
@@ -29,11 +29,8 @@ from relight.capture.hdr_brackets import (
     BlackLevel,
     HdrMergeError,
     Method,
-    check_exposed,
+    check_stack,
     hat_weights,
-    ignore_stack,
-    resolve_black_levels,
-    validate_stack,
 )
 
 log = logging.getLogger(__name__)
@@ -200,6 +197,68 @@ def _fill_missing_levels(curve: np.ndarray) -> tuple[np.ndarray, int]:
     return curve.astype(np.float32), int(bad.sum())
 
 
+def _sample_count(method: Method, samples: int | None, n_frames: int) -> int:
+    """Pixel locations to fit: ``samples``, or the default of ``method``; checked against
+    the least the fit accepts (Debevec needs ``N (P - 1) > 255``)."""
+    if samples is None:
+        samples = max(256, math.ceil(2 * 256 / (n_frames - 1))) if method == "debevec" else 4096
+    if samples < MIN_CALIBRATION_PIXELS:
+        raise HdrMergeError(f"samples={samples}: need at least {MIN_CALIBRATION_PIXELS}")
+    if method == "debevec" and samples * (n_frames - 1) <= 255:
+        raise HdrMergeError(
+            f"Debevec calibration with {n_frames} brackets needs more than "
+            f"{255 // (n_frames - 1)} samples (N (P - 1) > 255), got {samples}"
+        )
+    return samples
+
+
+def _calibration_images(
+    images: Sequence[np.ndarray],
+    times: np.ndarray,
+    mask: np.ndarray,
+    samples: int,
+    method: Method,
+    smooth_only: bool,
+) -> tuple[list[np.ndarray], int]:
+    """The chosen pixel locations packed into small images OpenCV reads in full
+    (:func:`_sample_images`), and the side of their square grid."""
+    side = math.isqrt(samples - 1) + 1  # ceil(sqrt(samples)): a side x side grid
+    chosen = _select_pixels(images, times, mask, side * side, smooth_only)
+    if chosen.size < side * side:
+        side = math.isqrt(chosen.size)
+        if method == "debevec" and side * side * (len(images) - 1) <= 255:
+            raise HdrMergeError(
+                f"only {chosen.size} usable pixel locations (unmasked, smooth): too few for a "
+                f"Debevec calibration of {len(images)} brackets (N (P - 1) > 255)"
+            )
+    return _sample_images(images, chosen[: side * side]), side
+
+
+def _fit_curve(
+    packed: list[np.ndarray],
+    times: np.ndarray,
+    method: Method,
+    n_samples: int,
+    lambda_: float,
+    max_iter: int,
+    threshold: float,
+) -> tuple[np.ndarray, float | None]:
+    """OpenCV's response fit of the packed images, missing levels filled, normalised to
+    ``curve[128] = 1``; with the smoothness weight used (None for Robertson)."""
+    if method == "debevec":
+        fitter = cv2.createCalibrateDebevec(samples=n_samples, lambda_=lambda_, random=False)
+        used_lambda: float | None = float(lambda_)
+    else:
+        fitter = cv2.createCalibrateRobertson(max_iter=max_iter, threshold=threshold)
+        used_lambda = None
+    with np.errstate(all="ignore"):
+        raw = np.asarray(fitter.process(packed, times.astype(np.float32)), dtype=np.float64)
+    curve, filled = _fill_missing_levels(raw.reshape(LDR_LEVELS, 3))
+    if filled:
+        log.info("%s response: %d curve entries had no data and were interpolated", method, filled)
+    return curve / curve[LDR_LEVELS // 2], used_lambda
+
+
 def calibrate_response(
     images_u8: Sequence[np.ndarray],
     times: Sequence[float],
@@ -226,8 +285,8 @@ def calibrate_response(
         (it needs ``N (P - 1) > 255``), 4096 for Robertson
     lambda_ : Debevec's smoothness weight (:data:`DEBEVEC_LAMBDA`)
     ignore : bool (H, W) or (P, H, W): pixels to leave out (e.g. a registration border)
-    black_level, saturation_level : as in :func:`relight.capture.hdr_fusion.merge_hdr`; they set the
-        residual's weights (OpenCV's fit itself uses its own triangle weights)
+    black_level, saturation_level : as in :func:`relight.capture.radiance_map.merge_hdr`;
+        they set the residual's weights (OpenCV's fit itself uses its own triangle weights)
     smooth_only : take samples only where the middle exposure's gradient is below its median
     max_iter, threshold : Robertson's iteration limit and convergence threshold
 
@@ -238,49 +297,14 @@ def calibrate_response(
     """
     if method not in ("debevec", "robertson"):
         raise HdrMergeError(f"unknown calibration method {method!r} (debevec or robertson)")
-    t = validate_stack(images_u8, times)
+    stack = check_stack(images_u8, times, ignore, black_level, saturation_level)
+    t, black = stack.times, stack.black_level
     images = [np.ascontiguousarray(im) for im in images_u8]
-    height, width = images[0].shape[:2]
-    mask = ignore_stack(ignore, len(images), (height, width))
-    black = resolve_black_levels(black_level, saturation_level, images, t, ignore)
-    check_exposed(images, int(black.min()), saturation_level)
-    n_frames = len(images)
-    if samples is None:
-        samples = max(256, math.ceil(2 * 256 / (n_frames - 1))) if method == "debevec" else 4096
-    if samples < MIN_CALIBRATION_PIXELS:
-        raise HdrMergeError(f"samples={samples}: need at least {MIN_CALIBRATION_PIXELS}")
-    if method == "debevec" and samples * (n_frames - 1) <= 255:
-        raise HdrMergeError(
-            f"Debevec calibration with {n_frames} brackets needs more than "
-            f"{255 // (n_frames - 1)} samples (N (P - 1) > 255), got {samples}"
-        )
+    samples = _sample_count(method, samples, len(images))
 
-    # Choose the pixel locations and pack them into small images OpenCV reads in full
-    side = math.isqrt(samples - 1) + 1  # ceil(sqrt(samples)): a side x side grid
-    chosen = _select_pixels(images, t, mask, side * side, smooth_only)
-    if chosen.size < side * side:
-        side = math.isqrt(chosen.size)
-        if method == "debevec" and side * side * (n_frames - 1) <= 255:
-            raise HdrMergeError(
-                f"only {chosen.size} usable pixel locations (unmasked, smooth): too few for a "
-                f"Debevec calibration of {n_frames} brackets (N (P - 1) > 255)"
-            )
-    packed = _sample_images(images, chosen[: side * side])
-    times32 = t.astype(np.float32)
-
-    # Fit the response with OpenCV
-    if method == "debevec":
-        fitter = cv2.createCalibrateDebevec(samples=side * side, lambda_=lambda_, random=False)
-        used_lambda: float | None = float(lambda_)
-    else:
-        fitter = cv2.createCalibrateRobertson(max_iter=max_iter, threshold=threshold)
-        used_lambda = None
-    with np.errstate(all="ignore"):
-        raw = np.asarray(fitter.process(packed, times32), dtype=np.float64).reshape(LDR_LEVELS, 3)
-    curve, filled = _fill_missing_levels(raw)
-    if filled:
-        log.info("%s response: %d curve entries had no data and were interpolated", method, filled)
-    curve = curve / curve[LDR_LEVELS // 2]
+    # Choose the pixel locations, fit the response with OpenCV
+    packed, side = _calibration_images(images, t, stack.ignore, samples, method, smooth_only)
+    curve, used_lambda = _fit_curve(packed, t, method, side * side, lambda_, max_iter, threshold)
 
     # Measure the fit residual on the calibration pixels
     sampled = [p[:side, :side] for p in packed]
@@ -292,7 +316,7 @@ def calibrate_response(
     log.info(
         "%s response from %d brackets, %d pixels: log residual %.4f",
         method,
-        n_frames,
+        len(images),
         side * side,
         residual,
     )

@@ -28,11 +28,15 @@ import logging
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from relight.capture.camera_reconstruction import project_points
+from relight.capture.colmap_model import project_points
 from relight.core.cameras import ViewCamera
+
+if TYPE_CHECKING:
+    import cv2
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +72,7 @@ class ScaleFit:
 # ArUco markers
 
 
-def aruco_dictionary(name: str):
+def aruco_dictionary(name: str) -> cv2.aruco.Dictionary:
     """The predefined OpenCV dictionary called ``name`` (e.g. ``DICT_4X4_50``)."""
     import cv2
 
@@ -170,7 +174,7 @@ def refine_corners_by_edges(
 
 
 def detect_markers(
-    grey: np.ndarray, dictionary, luminance: np.ndarray | None = None
+    grey: np.ndarray, dictionary: cv2.aruco.Dictionary, luminance: np.ndarray | None = None
 ) -> dict[int, np.ndarray]:
     """ArUco markers in an 8-bit image: id -> (4, 2) corners (OpenCV's order, clockwise from
     the marker's top left), pixels in the bundle's convention. Ids seen twice are dropped.
@@ -206,7 +210,9 @@ def detect_markers(
     return found
 
 
-def find_markers(rgb: np.ndarray, dictionary, *, linear: bool) -> dict[int, np.ndarray]:
+def find_markers(
+    rgb: np.ndarray, dictionary: cv2.aruco.Dictionary, *, linear: bool
+) -> dict[int, np.ndarray]:
     """Markers of one photo (float (H, W, 3); linear radiance if ``linear``, else code values):
     id -> (4, 2) corners in the bundle's pixel convention, edge-refined on linear photos."""
     luminance = np.asarray(rgb, np.float64) @ np.array([0.2126, 0.7152, 0.0722])

@@ -15,26 +15,27 @@ Luminaire frame (the IES LM-63 type C convention, right-handed)
                    seen from above, i.e. from +z)
 =================  ===============================================================
 
-so ``dir_in_luminaire = (sin g cos p, sin g sin p, -cos g)``. A frame is stored as a 3x3
-rotation ``luminaire_from_world`` whose rows are the luminaire x, y, z axes in world
+so ``dir_in_luminaire = (sin g cos p, sin g sin p, -cos g)``. The luminaire's orientation is
+a 3x3 rotation ``luminaire_from_world`` whose rows are the luminaire x, y, z axes in world
 coordinates (``dir_in_luminaire = luminaire_from_world @ dir_in_world``);
-:func:`frame_from_samples` picks one with the beam axis at nadir (z row = -beam axis).
+:func:`relight.core.goniometric_fit.beam_aligned_luminaire_from_world` picks one with the
+beam axis at nadir (z row = -beam axis).
 
 Units: intensity per RGB channel in photo-radiance units x m^2 (the bundle's convention: a
 diffuse patch of albedo rho at distance r, lit at angle theta, shows
 ``L = rho/pi * I cos(theta) / r^2``). Flux is intensity x steradian. Luminance ``Y`` of linear
 RGB uses the Rec. 709 / sRGB weights ``LUMA_709``.
 
-============================  ====================================================
-``Goniometric``               the table: ``intensity``, ``intensity_world``,
-                              ``flux`` (per channel), ``luminous_flux`` (Y)
-``Goniometric.from_table``    from a gridded table
-``Goniometric.from_samples``  (= ``fit_samples``) from scattered samples, as inverse
-                              radiosity gives them: ``covered`` / ``nearest_sample_deg``
-                              say where the table is extrapolated, ``fit`` the residual
-``frame_from_samples``        a luminaire frame from sample directions
-``PhotometricTable``          a scalar candela table as read from IES / EULUMDAT files
-============================  ====================================================
+=============================================  ==================================================
+``Goniometric``                                the table: ``intensity``, ``intensity_world``,
+                                               ``flux`` (per channel), ``luminous_flux`` (Y)
+``Goniometric.from_table``                     from a gridded table
+:mod:`relight.core.goniometric_fit`            from scattered samples, as inverse radiosity
+                                               gives them (``fit_samples``), and a luminaire
+                                               orientation from sample directions
+:mod:`relight.core.photometry`                 a scalar candela table as read from IES /
+                                               EULUMDAT files (``PhotometricTable``)
+=============================================  ==================================================
 """
 
 from __future__ import annotations
@@ -42,21 +43,15 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-from typing import Literal
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 log = logging.getLogger(__name__)
 
 LUMA_709 = np.array([0.2126, 0.7152, 0.0722])
 """Weights of linear Rec. 709 RGB giving luminance Y."""
 
-Symmetry = Literal["rotational", "quadrant", "bilateral_0_180", "bilateral_90_270", "full"]
 ANGLE_TOL_DEG = 1e-6
-POLE_PAD_DEG = 0.01
-"""Width of the zero ramp added where a photometric table ends at gamma = 90 (LM-63: no light
-beyond the last vertical angle)."""
 
 
 class GoniometricError(ValueError):
@@ -94,7 +89,7 @@ class FitReport:
 # --- directions and angles -----------------------------------------------------------------
 
 
-def _unit(v: np.ndarray, what: str) -> np.ndarray:
+def unit_directions(v: np.ndarray, what: str) -> np.ndarray:
     v = np.asarray(v, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise GoniometricError(f"{what} must have shape (N, 3), got {v.shape}")
@@ -107,7 +102,7 @@ def _unit(v: np.ndarray, what: str) -> np.ndarray:
 
 def angles_from_dir(dir_in_luminaire: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Type C angles of unit directions: ``gamma_deg`` in [0, 180], ``phi_deg`` in [0, 360)."""
-    d = _unit(dir_in_luminaire, "dir_in_luminaire")
+    d = unit_directions(dir_in_luminaire, "dir_in_luminaire")
     return _gamma_of(d), _phi_of(d)
 
 
@@ -173,7 +168,7 @@ def _zonal_gamma_weights(gamma_deg: np.ndarray) -> np.ndarray:
     return np.cos(edges[:-1]) - np.cos(edges[1:])
 
 
-def integrate_table(gamma_deg, phi_deg, values) -> FluxEstimate:
+def integrate_table(gamma_deg: np.ndarray, phi_deg: np.ndarray, values: np.ndarray) -> FluxEstimate:
     """Integral over the sphere of a (Ngamma, Nphi, ...) table, zero outside its gamma range."""
     v = np.asarray(values, dtype=np.float64)
     wp = phi_weights(phi_deg)
@@ -211,7 +206,9 @@ class Goniometric:
     pole_spread: float = 0.0
 
     @classmethod
-    def from_table(cls, gamma_deg, phi_deg, rgb_table, **extra) -> Goniometric:
+    def from_table(
+        cls, gamma_deg: np.ndarray, phi_deg: np.ndarray, rgb_table: np.ndarray, **extra: object
+    ) -> Goniometric:
         """Validate a table: ``rgb_table`` (Ng, Np, 3) or (Ng, Np) for grey; ``phi_deg`` may end
         with a 360 plane equal to the 0 plane, which is dropped."""
         g = np.asarray(gamma_deg, dtype=np.float64).ravel()
@@ -251,11 +248,6 @@ class Goniometric:
             )
         return cls(g, p, t, pole_spread=spread, **extra)
 
-    @classmethod
-    def from_samples(cls, dir_in_luminaire, rgb, weights=None, grid=2.5, **kw) -> Goniometric:
-        """Fit to scattered samples; see :func:`fit_samples`."""
-        return fit_samples(dir_in_luminaire, rgb, weights=weights, grid=grid, **kw)
-
     # Evaluate by bilinear interpolation, periodic in phi
     def intensity(self, dir_in_luminaire: np.ndarray) -> np.ndarray:
         """RGB intensity (N, 3) for directions (N, 3) in the luminaire frame (normalized here)."""
@@ -270,7 +262,7 @@ class Goniometric:
 
     def _interp(self, table: np.ndarray, dir_in_luminaire: np.ndarray) -> np.ndarray:
         """Bilinear in (gamma, phi), periodic in phi; table (Ng, Np, C) -> (N, C)."""
-        d = _unit(dir_in_luminaire, "dir_in_luminaire")
+        d = unit_directions(dir_in_luminaire, "dir_in_luminaire")
         i, t = _cell(self.gamma_deg, self._uniform[0], _gamma_of(d))
         n_phi = self.phi_deg.size
         flat = table.reshape(-1, table.shape[2])
@@ -298,7 +290,9 @@ class Goniometric:
         """Whether the gamma grid and the closed phi grid are evenly spaced."""
         return _is_uniform(self.gamma_deg), _is_uniform(self._phi_closed)
 
-    def intensity_world(self, dir_in_world: np.ndarray, luminaire_from_world) -> np.ndarray:
+    def intensity_world(
+        self, dir_in_world: np.ndarray, luminaire_from_world: np.ndarray
+    ) -> np.ndarray:
         """RGB intensity (N, 3) for world directions, given the 3x3 rotation whose rows are the
         luminaire axes in world."""
         r = check_rotation(luminaire_from_world)
@@ -325,7 +319,7 @@ class Goniometric:
         return self.nearest_sample_deg <= self.coverage_deg
 
 
-def check_rotation(m) -> np.ndarray:
+def check_rotation(m: np.ndarray) -> np.ndarray:
     """A 3x3 proper rotation, else GoniometricError."""
     r = np.asarray(m, dtype=np.float64)
     if r.shape != (3, 3) or not np.all(np.isfinite(r)):
@@ -337,257 +331,3 @@ def check_rotation(m) -> np.ndarray:
             f"det = {np.linalg.det(r):.3f})"
         )
     return r
-
-
-# --- fitting from scattered samples ----------------------------------------------------------
-
-
-def _grid(grid) -> tuple[np.ndarray, np.ndarray]:
-    if isinstance(grid, int | float):
-        step = float(grid)
-        if not 0 < step <= 45:
-            raise GoniometricError(f"grid step must be in (0, 45] degrees, got {step}")
-        ng = int(round(180.0 / step)) + 1
-        npf = int(round(360.0 / step))
-        return np.linspace(0, 180, ng), np.linspace(0, 360, npf, endpoint=False)
-    g, p = grid
-    return np.asarray(g, dtype=np.float64), np.asarray(p, dtype=np.float64)
-
-
-def fit_samples(
-    dir_in_luminaire: np.ndarray,
-    rgb: np.ndarray,
-    weights: np.ndarray | None = None,
-    grid: float | tuple[np.ndarray, np.ndarray] = 2.5,
-    bandwidth_deg: float | None = None,
-    coverage_deg: float | None = None,
-    k: int = 32,
-) -> Goniometric:
-    """Fit a goniometric table to scattered intensity samples.
-
-    Parameters
-    ----------
-    dir_in_luminaire : float (N, 3), directions from the light (normalized here), N >= 3
-    rgb : float (N, 3), intensity samples, photo-radiance units x m^2
-    weights : float (N,) > 0 or None, relative confidence of each sample
-    grid : step in degrees, or (gamma_deg, phi_deg) arrays for ``Goniometric.from_table``
-    bandwidth_deg : Gaussian kernel width; default 1.5 x the median sample spacing (at least
-        half the grid step)
-    coverage_deg : nodes farther than this from every sample are flagged uncovered; default
-        3 x the median sample spacing (at least the grid step)
-    k : number of nearest samples used per node
-
-    Returns
-    -------
-    Goniometric with ``nearest_sample_deg``, ``coverage_deg`` and ``fit``. Covered nodes get a
-    locally linear kernel regression (exact for intensities linear in direction, clamped to the
-    neighbours' range); uncovered nodes, and nodes where the local fit is ill-conditioned, a
-    normalized kernel average of their k nearest samples: bounded by the samples, never NaN.
-    """
-    d = _unit(dir_in_luminaire, "dir_in_luminaire")
-    y = np.asarray(rgb, dtype=np.float64)
-    n = d.shape[0]
-    if y.shape != (n, 3) or not np.all(np.isfinite(y)):
-        raise GoniometricError(f"rgb must be finite with shape ({n}, 3), got {y.shape}")
-    if n < 3:
-        raise GoniometricError(f"fit_samples needs at least 3 samples, got {n}")
-    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
-    if w.shape != (n,) or not np.all(np.isfinite(w)) or w.min() <= 0:
-        raise GoniometricError("weights must be finite and positive, one per sample")
-    gamma, phi = _grid(grid)
-    step = float(np.max(np.diff(gamma))) if gamma.size > 1 else 5.0
-
-    tree = cKDTree(d)
-    # Sample spacing: median angle to the nearest other sample
-    dd, _ = tree.query(d, k=2)
-    spacing = float(np.degrees(np.median(2 * np.arcsin(np.clip(dd[:, 1] / 2, 0, 1)))))
-    h = float(bandwidth_deg) if bandwidth_deg else max(1.5 * spacing, 0.5 * step)
-    cov = float(coverage_deg) if coverage_deg else max(3.0 * spacing, step)
-
-    # Query the k nearest samples of every node (poles once)
-    nodes = dir_from_angles(gamma[:, None], phi[None, :]).reshape(-1, 3)
-    kk = min(k, n)
-    chord, idx = tree.query(nodes, k=kk)
-    ang = 2 * np.arcsin(np.clip(chord / 2, 0, 1))  # radians, (M, kk)
-    hr = np.radians(h)
-    kern = w[idx] * np.exp(-(ang**2 - ang[:, :1] ** 2) / (2 * hr**2))
-    vals = y[idx]  # (M, kk, 3)
-    nw = np.einsum("mk,mkc->mc", kern, vals) / kern.sum(axis=1, keepdims=True)
-
-    # Locally linear fit in the tangent plane of each node
-    e1 = np.cross(nodes, np.array([0.0, 0.0, 1.0]))
-    small = np.linalg.norm(e1, axis=1) < 1e-6
-    e1[small] = np.array([1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(nodes, e1)
-    nb = d[idx]  # (M, kk, 3)
-    u = np.einsum("mkc,mc->mk", nb, e1)
-    v = np.einsum("mkc,mc->mk", nb, e2)
-    basis = np.stack([np.ones_like(u), u / hr, v / hr], axis=-1)  # (M, kk, 3)
-    ata = np.einsum("mk,mka,mkb->mab", kern, basis, basis)
-    atb = np.einsum("mk,mka,mkc->mac", kern, basis, vals)
-    cond = np.linalg.cond(ata)
-    ok = np.isfinite(cond) & (cond < 1e4) & (ang[:, 0] <= np.radians(cov))
-    ll = nw.copy()
-    if ok.any():
-        sol = np.linalg.solve(ata[ok], atb[ok])[:, 0, :]
-        lo, hi = vals[ok].min(axis=1), vals[ok].max(axis=1)
-        ll[ok] = np.clip(sol, lo, hi)
-    table = np.maximum(ll, 0.0).reshape(gamma.size, phi.size, 3)
-    nearest = np.degrees(ang[:, 0]).reshape(gamma.size, phi.size)
-    nearest[0, :] = nearest[0].min()
-    nearest[-1, :] = nearest[-1].min()
-
-    gonio = Goniometric.from_table(gamma, phi, table, nearest_sample_deg=nearest, coverage_deg=cov)
-    # Residual of the interpolated table at the samples
-    res = gonio.intensity(d) - y
-    rms = np.sqrt(np.average(res**2, axis=0, weights=w))
-    scale = float(np.sqrt(np.average(np.sum(y**2, axis=1), weights=w) / 3.0))
-    covered_sr = float(
-        integrate_table(gamma, gonio.phi_deg, (gonio.nearest_sample_deg <= cov) * 1.0).value
-    )
-    report = FitReport(
-        rms=rms,
-        rms_relative=float(np.sqrt(np.mean(rms**2)) / max(scale, 1e-300)),
-        max_relative=float(np.abs(res).max() / max(np.abs(y).max(), 1e-300)),
-        n_samples=n,
-        bandwidth_deg=h,
-        coverage_deg=cov,
-        covered_solid_angle_sr=covered_sr,
-    )
-    log.info(
-        "fitted goniometric to %d samples: rms %.3g relative, covered %.2f sr",
-        n,
-        report.rms_relative,
-        covered_sr,
-    )
-    return dataclasses.replace(gonio, fit=report)
-
-
-def frame_from_samples(
-    dir_in_world: np.ndarray,
-    weights: np.ndarray | None = None,
-    x_hint: np.ndarray | None = None,
-    min_resultant: float = 0.05,
-) -> np.ndarray:
-    """A luminaire frame whose nadir (gamma = 0) is the samples' mean direction (beam axis).
-
-    Parameters
-    ----------
-    dir_in_world : float (N, 3), directions from the light
-    weights : float (N,) >= 0, e.g. the samples' luminance, so the axis follows the beam
-    x_hint : world vector to use as the luminaire x axis (phi = 0) after orthogonalization;
-        default the world axis most orthogonal to the beam axis
-    min_resultant : the weighted mean resultant length below which no axis is defined
-
-    Returns
-    -------
-    float64 (3, 3) rotation ``luminaire_from_world``: rows are the luminaire x, y, z axes in
-    world; z = -beam axis (LM-63: gamma is measured from nadir = -z).
-    """
-    d = _unit(dir_in_world, "dir_in_world")
-    w = np.ones(d.shape[0]) if weights is None else np.asarray(weights, dtype=np.float64).ravel()
-    if w.shape != (d.shape[0],) or not np.all(np.isfinite(w)) or w.min() < 0 or w.sum() <= 0:
-        raise GoniometricError("weights must be finite, non-negative, one per direction")
-    m = (w[:, None] * d).sum(axis=0)
-    rbar = float(np.linalg.norm(m) / w.sum())
-    if rbar < min_resultant:
-        raise GoniometricError(
-            f"sample directions have no dominant axis (mean resultant length {rbar:.3g} < "
-            f"{min_resultant}); pass an explicit frame"
-        )
-    axis = m / np.linalg.norm(m)
-    z = -axis
-    if x_hint is None:
-        x_hint = np.eye(3)[int(np.argmin(np.abs(axis)))]
-    x = np.asarray(x_hint, dtype=np.float64) - np.dot(x_hint, z) * z
-    if np.linalg.norm(x) < 1e-6:
-        raise GoniometricError("x_hint is parallel to the beam axis")
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z])
-
-
-# --- scalar photometric tables (IES / EULUMDAT) --------------------------------------------
-
-
-@dataclasses.dataclass(eq=False)
-class PhotometricTable:
-    """A scalar candela table as stored in a photometric file, symmetry not yet expanded.
-
-    Attributes
-    ----------
-    gamma_deg : float64 (Ng,), type C vertical angles from nadir, ascending
-    phi_deg : float64 (Np,), C-plane angles, ascending, covering the range of ``symmetry``
-    candela : float64 (Ng, Np), cd, all multipliers applied
-    symmetry : "rotational" (one plane), "quadrant" (0..90), "bilateral_0_180" (0..180),
-        "bilateral_90_270" (90..270) or "full" (0..<360, a trailing 360 plane allowed)
-    declared_lumens : lamp lumens the file declares (None for absolute photometry)
-    keywords : file keywords / header fields, in file order
-    metadata : format details (version, units, dimensions, factors, lamp sets, tilt, ...)
-    """
-
-    gamma_deg: np.ndarray
-    phi_deg: np.ndarray
-    candela: np.ndarray
-    symmetry: Symmetry
-    declared_lumens: float | None = None
-    keywords: dict[str, str] = dataclasses.field(default_factory=dict)
-    metadata: dict = dataclasses.field(default_factory=dict)
-
-    def expanded(self) -> tuple[np.ndarray, np.ndarray]:
-        """(phi_deg in [0, 360), candela (Ng, Np_full)) with the symmetry unfolded."""
-        p, c = self.phi_deg, self.candela
-        if self.symmetry == "rotational":
-            return np.array([0.0]), c[:, :1]
-        if self.symmetry == "full":
-            keep = p < 360.0 - ANGLE_TOL_DEG
-            return p[keep], c[:, keep]
-        # Mirror the stored half: quadrant 0..90 -> 0..180 -> 0..360; bilateral 0..180 at the
-        # 0-180 plane (phi -> 360 - phi); bilateral 90..270 at the 90-270 plane (180 - phi)
-        if self.symmetry == "quadrant":
-            p, c = np.concatenate([p, 180.0 - p[-2::-1]]), np.hstack([c, c[:, -2::-1]])
-        p, c = _mirror(p, c, 180.0 if self.symmetry == "bilateral_90_270" else 360.0)
-        order = np.argsort(p % 360.0)
-        return (p % 360.0)[order], c[:, order]
-
-    def luminous_flux(self) -> FluxEstimate:
-        """Total lumens of the candela table (zero outside its gamma range) and the error."""
-        p, c = self.expanded()
-        est = integrate_table(self.gamma_deg, p, c)
-        return FluxEstimate(float(est.value), float(est.quadrature_error))
-
-    def to_goniometric(self, rgb_ratio=None, units_per_candela: float | None = None) -> Goniometric:
-        """The table as a Goniometric: gamma padded with zeros to [0, 180], symmetry unfolded,
-        candela x ``units_per_candela`` x ``rgb_ratio`` per channel. Defaults come from the
-        ``_RELIGHT_RGB`` / ``_RELIGHT_UNITS`` keywords ``write_ies`` stores, else 1 and (1,1,1).
-        """
-        if rgb_ratio is None:
-            rgb_ratio = _floats(self.keywords.get("_RELIGHT_RGB"), 3) or (1.0, 1.0, 1.0)
-        if units_per_candela is None:
-            units_per_candela = (_floats(self.keywords.get("_RELIGHT_UNITS"), 1) or (1.0,))[0]
-        p, c = self.expanded()
-        g = self.gamma_deg.copy()
-        if g[0] > ANGLE_TOL_DEG:
-            g = np.concatenate([[0.0, max(g[0] - POLE_PAD_DEG, g[0] / 2)], g])
-            c = np.vstack([np.zeros((2, c.shape[1])), c])
-        if g[-1] < 180.0 - ANGLE_TOL_DEG:
-            g = np.concatenate([g, [min(g[-1] + POLE_PAD_DEG, (g[-1] + 180) / 2), 180.0]])
-            c = np.vstack([c, np.zeros((2, c.shape[1]))])
-        rgb = c[:, :, None] * float(units_per_candela) * np.asarray(rgb_ratio, dtype=np.float64)
-        return Goniometric.from_table(g, p, rgb)
-
-
-def _mirror(p, c, axis2):
-    """Append the planes ``axis2 - phi`` of the interior planes of a half table (the end planes
-    lie on the mirror axis and are not duplicated)."""
-    return np.concatenate([p, axis2 - p[1:-1]]), np.hstack([c, c[:, 1:-1]])
-
-
-def _floats(text: str | None, n: int) -> tuple[float, ...] | None:
-    if not text:
-        return None
-    try:
-        vals = tuple(float(t) for t in text.replace(",", " ").split()[:n])
-    except ValueError:
-        return None
-    return vals if len(vals) == n else None

@@ -3,7 +3,7 @@
 The relighting pipeline (Grosch, Müller, Kresse 2003, "Consistent interactive augmentation of
 live camera images with correct near-field illumination") works on *linear* radiance: an HDR
 photograph (OpenEXR, Radiance ``.hdr``, float TIFF) or one merged from LDR exposure brackets
-(:mod:`relight.capture.hdr_fusion`). This module reads and writes those files and nothing else:
+(:mod:`relight.capture.radiance_map`). This module reads and writes those files and nothing else:
 
 =============================  ===========================================================
 function                       what it does

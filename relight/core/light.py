@@ -101,11 +101,17 @@ class Light:
         return self.goniometric.intensity_world(dir_in_world, self.luminaire_from_world)
 
     def intensity_toward(self, points_in_world: np.ndarray) -> np.ndarray:
-        """float64 (N, 3): the intensity toward points (N, 3) from the light's centre."""
-        d = np.asarray(points_in_world, np.float64) - self.position_in_world
-        r = np.sqrt(np.einsum("ij,ij->i", d, d))
-        d /= np.maximum(r, 1e-12)[:, None]
-        return np.asarray(self.intensity_world(d), np.float64)
+        """float64 (N, 3): the intensity toward points (N, 3) world metres from the light's
+        centre (0 at a point on the centre, which no shadow ray can reach)."""
+        u = np.asarray(points_in_world, dtype=np.float64) - self.position_in_world
+        length = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1] + u[:, 2] * u[:, 2])
+        u /= length[:, None]
+        away = length > 0
+        if away.all():
+            return np.asarray(self.intensity_world(u), dtype=np.float64)
+        out = np.zeros((u.shape[0], 3))
+        out[away] = np.asarray(self.intensity_world(u[away]), dtype=np.float64)
+        return out
 
     def make_sampler(self, levels: int, rng: np.random.Generator) -> LightSampler:
         """The jittered grid of the light's box split ``levels`` times (section 3.1)."""

@@ -5,7 +5,7 @@ file, the format lighting tools exchange; vendor IES files come in as lights to 
 
 Reading
 -------
-``read_ies(path) -> PhotometricTable`` (see ``relight.core.goniometric``): keywords (``[MORE]``
+``read_ies(path) -> PhotometricTable`` (see ``relight.core.photometry``): keywords (``[MORE]``
 continues the previous one), ``TILT=NONE`` or ``TILT=INCLUDE`` (the tilt table is read and kept
 in ``metadata["tilt"]``, not applied: it depends on how the luminaire is mounted), candela
 multiplier, ballast factor (and, before LM-63-2002, the ballast-lamp factor) applied to the
@@ -39,6 +39,7 @@ colour; ``_RGB_SPREAD`` says how far from that the light was).
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import logging
 import re
@@ -47,36 +48,28 @@ from pathlib import Path
 import numpy as np
 from scipy.interpolate import RegularGridInterpolator
 
-from relight.core.goniometric import (
-    ANGLE_TOL_DEG,
-    LUMA_709,
-    Goniometric,
+from relight.core.goniometric import ANGLE_TOL_DEG, Goniometric
+from relight.core.photometry import (
+    LDT_TO_IES_KEYWORDS,
+    PhotometricFormatError,
     PhotometricTable,
     Symmetry,
-    dir_from_angles,
+    format_number,
+    read_text,
+    split_lines,
+    table_to_write,
 )
 
 log = logging.getLogger(__name__)
 
 TYPE_B_STEP_DEG = 1.0
 """Grid step of the type C table a type B file is resampled to (finer if the file is)."""
+DEFAULT_VERSION = "LM-63-1986"
+"""The version of a file without an ``IESNA`` version line."""
 
 
-_FROM_LDT = {
-    "company": "MANUFAC",
-    "luminaire_name": "LUMINAIRE",
-    "luminaire_number": "LUMCAT",
-    "report_number": "TEST",
-}
-
-
-class IESFormatError(ValueError):
+class IESFormatError(PhotometricFormatError):
     """A malformed or unsupported IES file; ``path`` and ``line`` (1-based) say where."""
-
-    def __init__(self, message: str, path: str | Path = "<string>", line: int | None = None):
-        self.path, self.line, self.reason = str(path), line, message
-        where = f"{self.path}, line {line}" if line is not None else self.path
-        super().__init__(f"{where}: {message}")
 
 
 class _Tokens:
@@ -120,38 +113,52 @@ class _Tokens:
         return int(round(v))
 
 
+@dataclasses.dataclass(frozen=True)
+class _Preamble:
+    """What precedes the numbers: the version, the keywords, and the TILT= line (0-based)."""
+
+    version: str
+    keywords: dict[str, str]
+    tilt_at: int
+
+
+@dataclasses.dataclass(frozen=True)
+class _Numbers:
+    """The two lines of numbers after the tilt (LM-63 fields, in file order) and their line."""
+
+    n_lamps: int
+    lumens_per_lamp: float
+    multiplier: float
+    n_v: int
+    n_h: int
+    ptype: int
+    units: int
+    width: float
+    length: float
+    height: float
+    ballast: float
+    second: float
+    watts: float
+    line: int
+
+
 def read_ies(path: str | Path) -> PhotometricTable:
     """Read an IES LM-63 file into a type C ``PhotometricTable`` (see the module docstring)."""
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise IESFormatError(f"cannot read: {exc}", path) from exc
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")
-    return parse_ies(text, path)
+    return parse_ies(read_text(path, IESFormatError), Path(path))
 
 
-def parse_ies(text: str, path: str | Path = "<string>") -> PhotometricTable:
-    """Parse the text of an IES file; ``path`` only names it in errors."""
-    path = str(path)
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-
-    # Read the version line and keywords up to TILT=
-    version = "LM-63-1986"
+def _read_preamble(lines: list[str], path: str) -> _Preamble:
+    """The version line and the keywords up to TILT= (``[MORE]`` continues the last one)."""
+    version = DEFAULT_VERSION
     keywords: dict[str, str] = {}
     last_key = None
-    tilt_at = None
     for k, raw in enumerate(lines):
         s = raw.strip()
         if k == 0 and (s.upper().startswith("IES") and ("LM-63" in s.upper() or "91" in s)):
             version = s.split(":", 1)[1].strip() if ":" in s else s
             continue
         if s.upper().startswith("TILT"):
-            tilt_at = k
-            break
+            return _Preamble(version, keywords, k)
         m = re.match(r"\[([^\]]*)\]\s*(.*)$", s)
         if m:
             key, val = m.group(1).strip().upper(), m.group(2).rstrip()
@@ -162,31 +169,32 @@ def parse_ies(text: str, path: str | Path = "<string>") -> PhotometricTable:
             last_key = key
         elif s:
             keywords["_TEXT"] = keywords.get("_TEXT", "") + s + "\n"
-    if tilt_at is None:
-        last = max((k + 1 for k, x in enumerate(lines) if x.strip()), default=1)
-        raise IESFormatError("no TILT= line found", path, last)
-    tilt_value = lines[tilt_at].split("=", 1)[1].strip() if "=" in lines[tilt_at] else ""
-    tok = _Tokens(lines[tilt_at + 1 :], tilt_at + 2, path)
+    last = max((k + 1 for k, x in enumerate(lines) if x.strip()), default=1)
+    raise IESFormatError("no TILT= line found", path, last)
 
-    # Read the tilt table
-    tilt = None
+
+def _read_tilt(tok: _Tokens, tilt_value: str, path: str, tilt_at: int) -> dict | None:
+    """The TILT=INCLUDE table (None for TILT=NONE); a separate tilt file is an error."""
     if tilt_value.upper() == "INCLUDE":
         geometry = tok.take_int("tilt lamp-to-luminaire geometry")
         n_tilt = tok.take_int("number of tilt angles")
-        tilt = {
+        return {
             "lamp_to_luminaire_geometry": geometry,
             "angles_deg": tok.take(n_tilt, "tilt angles").tolist(),
             "factors": tok.take(n_tilt, "tilt multiplying factors").tolist(),
         }
-    elif tilt_value.upper() != "NONE":
+    if tilt_value.upper() != "NONE":
         raise IESFormatError(
             f"TILT={tilt_value} names a separate tilt file, which is not supported; "
             "inline its table with TILT=INCLUDE",
             path,
             tilt_at + 1,
         )
+    return None
 
-    # Read the two lines of numbers
+
+def _read_numbers(tok: _Tokens, path: str) -> _Numbers:
+    """The two lines of numbers, checked: type C or B, at least one angle each way."""
     header_line = tok.line()
     n_lamps = tok.take_int("number of lamps")
     lumens_per_lamp, multiplier = tok.take(2, "lamp lumens and candela multiplier")
@@ -208,8 +216,16 @@ def parse_ies(text: str, path: str | Path = "<string>") -> PhotometricTable:
         raise IESFormatError(f"{n_v} vertical x {n_h} horizontal angles", path, header_line)
     if units not in (1, 2):
         log.warning("%s: units type %d is neither 1 (feet) nor 2 (metres)", path, units)
+    return _Numbers(
+        n_lamps, lumens_per_lamp, multiplier, n_v, n_h, ptype, units,
+        width, length, height, ballast, second, watts, header_line,
+    )  # fmt: skip
 
-    # Read the angles and the candela table
+
+def _read_table(tok: _Tokens, nums: _Numbers, path: str):
+    """Vertical angles, horizontal angles, candela (Nh, Nv) as in the file, and the lines of
+    the two angle lists."""
+    n_v, n_h = nums.n_v, nums.n_h
     v_line = tok.line()
     v = tok.take(n_v, "vertical angles")
     h_line = tok.line()
@@ -230,38 +246,64 @@ def parse_ies(text: str, path: str | Path = "<string>") -> PhotometricTable:
             raise IESFormatError(f"{name} angles must be strictly ascending", path, ln)
     if not np.all(np.isfinite(cand)) or cand.min() < 0:
         raise IESFormatError("candela values must be finite and non-negative", path, v_line)
+    return v, h, cand, v_line, h_line
 
-    # Apply the multipliers
+
+def _is_before_2002(version: str) -> bool:
+    """Whether the file's version predates LM-63-2002 (its second factor is the ballast-lamp
+    factor, applied to the candela values)."""
     year = re.search(r"(19|20)\d\d", version)
-    old = (int(year.group(0)) if year else 1991 if "91" in version else 1986) < 2002
-    scale = multiplier * ballast * (second if old else 1.0)
-    cand = cand * scale
-    feet = 0.3048 if units == 1 else 1.0
-    metadata = {
+    return (int(year.group(0)) if year else 1991 if "91" in version else 1986) < 2002
+
+
+def _metadata(nums: _Numbers, version: str, path: str, tilt: dict | None) -> dict:
+    """The format details a ``PhotometricTable`` keeps of an IES file."""
+    old = _is_before_2002(version)
+    feet = 0.3048 if nums.units == 1 else 1.0
+    return {
         "format": "IES",
         "version": version,
         "source": path,
-        "photometric_type": "C" if ptype == 1 else "B",
-        "units": "feet" if units == 1 else "meters",
-        "width_m": width * feet,
-        "length_m": length * feet,
-        "height_m": height * feet,
-        "n_lamps": n_lamps,
-        "lumens_per_lamp": lumens_per_lamp,
-        "candela_multiplier": multiplier,
-        "ballast_factor": ballast,
-        ("ballast_lamp_factor" if old else "file_generation_type"): second,
-        "input_watts": watts,
+        "photometric_type": "C" if nums.ptype == 1 else "B",
+        "units": "feet" if nums.units == 1 else "meters",
+        "width_m": nums.width * feet,
+        "length_m": nums.length * feet,
+        "height_m": nums.height * feet,
+        "n_lamps": nums.n_lamps,
+        "lumens_per_lamp": nums.lumens_per_lamp,
+        "candela_multiplier": nums.multiplier,
+        "ballast_factor": nums.ballast,
+        ("ballast_lamp_factor" if old else "file_generation_type"): nums.second,
+        "input_watts": nums.watts,
         "tilt": tilt,
     }
-    declared = n_lamps * lumens_per_lamp if lumens_per_lamp > 0 else None
 
-    if ptype == 1:
+
+def parse_ies(text: str, path: str | Path = "<string>") -> PhotometricTable:
+    """Parse the text of an IES file; ``path`` only names it in errors."""
+    path = str(path)
+    lines = split_lines(text)
+    pre = _read_preamble(lines, path)
+    tilt_line = lines[pre.tilt_at]
+    tilt_value = tilt_line.split("=", 1)[1].strip() if "=" in tilt_line else ""
+    tok = _Tokens(lines[pre.tilt_at + 1 :], pre.tilt_at + 2, path)
+    tilt = _read_tilt(tok, tilt_value, path, pre.tilt_at)
+    nums = _read_numbers(tok, path)
+    v, h, cand, v_line, h_line = _read_table(tok, nums, path)
+
+    # Apply the multipliers
+    old = _is_before_2002(pre.version)
+    cand = cand * (nums.multiplier * nums.ballast * (nums.second if old else 1.0))
+    metadata = _metadata(nums, pre.version, path, tilt)
+    lumens = nums.lumens_per_lamp
+    declared = nums.n_lamps * lumens if lumens > 0 else None
+
+    if nums.ptype == 1:
         sym = _type_c_symmetry(v, h, path, v_line, h_line)
-        return PhotometricTable(v, h, cand.T.copy(), sym, declared, keywords, metadata)
+        return PhotometricTable(v, h, cand.T.copy(), sym, declared, pre.keywords, metadata)
     gamma, phi, cand_c = type_b_to_c(h, v, cand, path=path, h_line=h_line, v_line=v_line)
     metadata["type_b"] = {"horizontal_deg": h, "vertical_deg": v, "candela": cand}
-    return PhotometricTable(gamma, phi, cand_c, "full", declared, keywords, metadata)
+    return PhotometricTable(gamma, phi, cand_c, "full", declared, pre.keywords, metadata)
 
 
 def _near(a: float, b: float) -> bool:
@@ -295,7 +337,14 @@ def _type_c_symmetry(v, h, path, v_line, h_line) -> Symmetry:
     )
 
 
-def type_b_to_c(h_deg, v_deg, cand_hv, path="<string>", h_line=None, v_line=None):
+def type_b_to_c(
+    h_deg: np.ndarray,
+    v_deg: np.ndarray,
+    cand_hv: np.ndarray,
+    path: str = "<string>",
+    h_line: int | None = None,
+    v_line: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Resample a type B table (Nh, Nv) in cd to type C: returns (gamma_deg, phi_deg,
     candela (Ng, Np)); see the module docstring for the axes."""
     h, v, c = np.asarray(h_deg, float), np.asarray(v_deg, float), np.asarray(cand_hv, float)
@@ -330,12 +379,11 @@ def type_b_to_c(h_deg, v_deg, cand_hv, path="<string>", h_line=None, v_line=None
 # --- writing --------------------------------------------------------------------------------
 
 
-def _num(x: float) -> str:
-    return np.format_float_positional(float(x), unique=True, trim="-")
+# --- writing --------------------------------------------------------------------------------
 
 
 def _wrap(values, per_line: int = 10) -> list[str]:
-    vals = [_num(x) for x in values]
+    vals = [format_number(x) for x in values]
     return [" ".join(vals[k : k + per_line]) for k in range(0, len(vals), per_line)]
 
 
@@ -361,12 +409,7 @@ def write_ies(
     keywords : extra keywords, e.g. {"LUMINAIRE": "..."}; keys without brackets
     issue_date : the [ISSUEDATE] (default today, ISO format)
     """
-    if isinstance(source, Goniometric):
-        table = goniometric_to_table(source, channel, units_per_candela, symmetry)
-    elif isinstance(source, PhotometricTable):
-        table = source
-    else:
-        raise TypeError(f"write_ies takes a Goniometric or PhotometricTable, got {type(source)}")
+    table = table_to_write(source, "write_ies", channel, units_per_candela, symmetry)
     kw = {
         "TEST": "relight reconstruction",
         "TESTLAB": "relight (inverse radiosity from HDR photographs)",
@@ -374,7 +417,7 @@ def write_ies(
         "MANUFAC": "unknown",
     }
     for key, val in table.keywords.items():  # EULUMDAT text fields become IES keywords
-        key = _FROM_LDT.get(key, key)
+        key = LDT_TO_IES_KEYWORDS.get(key, key)
         if key != "_TEXT":
             kw[key if key.isupper() else "_" + key.upper()] = val
     kw.update({k.strip("[]").upper(): v for k, v in (keywords or {}).items()})
@@ -399,10 +442,10 @@ def write_ies(
     lumens = table.declared_lumens / n_lamps if table.declared_lumens else -1
     g, p, c = table.gamma_deg, table.phi_deg, table.candela
     out.append(
-        f"{n_lamps} {_num(lumens)} 1 {g.size} {p.size} 1 2 "
-        f"{_num(md.get('width_m', 0))} {_num(md.get('length_m', 0))} {_num(md.get('height_m', 0))}"
+        f"{n_lamps} {format_number(lumens)} 1 {g.size} {p.size} 1 2 "
+        + " ".join(format_number(md.get(k, 0)) for k in ("width_m", "length_m", "height_m"))
     )
-    out.append(f"1 1.00001 {_num(md.get('input_watts', 0))}")
+    out.append(f"1 1.00001 {format_number(md.get('input_watts', 0))}")
     out += _wrap(g)
     out += _wrap(p)
     for j in range(p.size):
@@ -410,80 +453,3 @@ def write_ies(
     Path(path).write_text("\n".join(out) + "\n", encoding="ascii", errors="replace")
     log.info("wrote %s: %d x %d candela values", path, g.size, p.size)
     return table
-
-
-def goniometric_to_table(
-    gonio: Goniometric, channel: str = "Y", units_per_candela: float = 1.0, symmetry="full"
-) -> PhotometricTable:
-    """The scalar table ``write_ies`` writes for a Goniometric, with the _RELIGHT_ keywords."""
-    weights = {"Y": LUMA_709, "R": [1, 0, 0], "G": [0, 1, 0], "B": [0, 0, 1]}
-    if channel not in weights or units_per_candela <= 0:
-        raise ValueError(f"channel must be Y, R, G or B and units_per_candela > 0: {channel}")
-    scalar = gonio.rgb @ np.asarray(weights[channel], dtype=np.float64)
-    flux_rgb = gonio.flux().value
-    flux_s = float(np.dot(flux_rgb, weights[channel]))
-    ratio = flux_rgb / flux_s if flux_s > 0 else np.ones(3)
-    # How far each bright direction's colour is from the global ratio
-    bright = scalar > 0.01 * scalar.max() if scalar.max() > 0 else np.zeros_like(scalar, bool)
-    spread = 0.0
-    if bright.any():
-        local = gonio.rgb[bright] / scalar[bright][:, None]
-        spread = float((np.abs(local - ratio) / np.maximum(ratio, 1e-300)).max())
-    phi = np.concatenate([gonio.phi_deg, [360.0]]) if gonio.phi_deg.size > 1 else gonio.phi_deg
-    cand = scalar / units_per_candela
-    cand = np.hstack([cand, cand[:, :1]]) if phi.size > 1 else cand
-    kw = {
-        "_RELIGHT_CHANNEL": channel,
-        "_RELIGHT_UNITS": _num(units_per_candela),
-        "_RELIGHT_RGB": " ".join(_num(round(r, 9)) for r in ratio),
-        "_RELIGHT_RGB_SPREAD": f"{spread:.3g}",
-    }
-    sym: Symmetry = "rotational" if gonio.phi_deg.size == 1 else "full"
-    if symmetry != "full" and sym == "full":
-        phi, cand, asym = reduce_symmetry(gonio.gamma_deg, gonio.phi_deg, cand[:, :-1], symmetry)
-        kw["_RELIGHT_ASYMMETRY"] = f"{asym:.3g}"
-        log.info("folded to %s symmetry: max asymmetry removed %.3g of peak", symmetry, asym)
-        sym = symmetry
-    return PhotometricTable(
-        gonio.gamma_deg.copy(), phi, cand, sym, None, kw, {"format": "IES", "n_lamps": 1}
-    )
-
-
-def reduce_symmetry(
-    gamma_deg: np.ndarray, phi_deg: np.ndarray, candela: np.ndarray, symmetry: Symmetry
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Fold a full table (phi in [0, 360)) to a symmetry by averaging each orbit of mirrored
-    planes (bilinear in phi); returns (phi_half, candela_half, max relative asymmetry)."""
-    gon = Goniometric.from_table(np.asarray(gamma_deg), phi_deg, candela)
-    g = gon.gamma_deg
-    half = {
-        "rotational": np.array([0.0]),
-        "quadrant": phi_deg[phi_deg <= 90.0 + ANGLE_TOL_DEG],
-        "bilateral_0_180": phi_deg[phi_deg <= 180.0 + ANGLE_TOL_DEG],
-        "bilateral_90_270": phi_deg[(phi_deg >= 90 - ANGLE_TOL_DEG) & (phi_deg <= 270.001)],
-        "full": phi_deg,
-    }[symmetry]
-    if symmetry == "rotational":
-        orbit = [phi_deg]
-    else:
-        mirrors = {
-            "quadrant": [-half, 180 - half, 180 + half],
-            "bilateral_0_180": [-half],
-            "bilateral_90_270": [180 - half],
-            "full": [],
-        }[symmetry]
-        orbit = [half, *mirrors]
-    vals = []
-    for o in orbit:
-        gg, pp = np.meshgrid(g, np.asarray(o) % 360.0, indexing="ij")
-        vals.append(gon.intensity(dir_from_angles(gg.ravel(), pp.ravel()))[:, 0])
-    if symmetry == "rotational":
-        stack = vals[0].reshape(g.size, -1)
-        out = stack.mean(axis=1, keepdims=True)
-        dev = np.abs(stack - out).max()
-    else:
-        stack = np.stack(vals)
-        out = stack.mean(axis=0).reshape(g.size, -1)
-        dev = np.abs(stack - stack.mean(axis=0)).max()
-    asym = float(dev / max(float(np.abs(candela).max()), 1e-300))
-    return half, out, asym

@@ -44,14 +44,17 @@ from pathlib import Path
 
 import numpy as np
 
-from relight.core.goniometric import (
-    ANGLE_TOL_DEG,
-    Goniometric,
+from relight.core.goniometric import ANGLE_TOL_DEG, Goniometric, integrate_table
+from relight.core.photometry import (
+    LDT_TO_IES_KEYWORDS,
+    PhotometricFormatError,
     PhotometricTable,
     Symmetry,
-    integrate_table,
+    format_number,
+    read_text,
+    split_lines,
+    table_to_write,
 )
-from relight.core.photometry_ies import goniometric_to_table
 
 log = logging.getLogger(__name__)
 
@@ -91,15 +94,12 @@ _ISYM: dict[int, Symmetry] = {
     3: "bilateral_90_270",
     4: "quadrant",
 }
+_STORED_RANGE = {2: (0, 180), 3: (90, 270), 4: (0, 90)}
+"""The C-plane range (after Isym 3's mirroring) the stored planes of an Isym must span."""
 
 
-class LDTFormatError(ValueError):
+class LDTFormatError(PhotometricFormatError):
     """A malformed EULUMDAT file; ``path`` and ``line`` (1-based) say where."""
-
-    def __init__(self, message: str, path: str | Path = "<string>", line: int | None = None):
-        self.path, self.line, self.reason = str(path), line, message
-        where = f"{self.path}, line {line}" if line is not None else self.path
-        super().__init__(f"{where}: {message}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,53 +122,77 @@ def _number(text: str, what: str, path: str, line: int) -> float:
         raise LDTFormatError(msg, path, line) from None
 
 
+class _Lines:
+    """The file's lines (trailing blank ones dropped), read one field per line."""
+
+    def __init__(self, text: str, path: str) -> None:
+        self.lines = split_lines(text)
+        while self.lines and not self.lines[-1].strip():
+            self.lines.pop()
+        self.path = path
+
+    def field(self, k: int, what: str) -> str:
+        if k >= len(self.lines):
+            raise LDTFormatError(f"file ends before {what}", self.path, len(self.lines))
+        return self.lines[k]
+
+
+class _Tokens:
+    """The numbers from a line on, whitespace-separated, each with its line number."""
+
+    def __init__(self, lines: _Lines, first: int) -> None:
+        self.items = [
+            (t, first + 1 + j) for j, s in enumerate(lines.lines[first:]) for t in s.split()
+        ]
+        self.pos, self.path, self.n_lines = 0, lines.path, len(lines.lines)
+
+    def take(self, n: int, what: str) -> tuple[np.ndarray, int]:
+        """The next n numbers and the line of the first."""
+        if self.pos + n > len(self.items):
+            raise LDTFormatError(
+                f"file ends after {len(self.items) - self.pos} of the {n} {what}",
+                self.path,
+                self.n_lines,
+            )
+        part = self.items[self.pos : self.pos + n]
+        vals = np.array([_number(t, what, self.path, ln) for t, ln in part])
+        self.pos += n
+        return vals, part[0][1]
+
+
 def read_ldt(path: str | Path, lamp_set: int = 0) -> PhotometricTable:
     """Read a EULUMDAT file into a ``PhotometricTable`` in cd (see the module docstring)."""
-    path = Path(path)
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise LDTFormatError(f"cannot read: {exc}", path) from exc
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        text = raw.decode("latin-1")
-    return parse_ldt(text, path, lamp_set)
+    return parse_ldt(read_text(path, LDTFormatError), Path(path), lamp_set)
 
 
-def parse_ldt(text: str, path: str | Path = "<string>", lamp_set: int = 0) -> PhotometricTable:
-    """Parse the text of a EULUMDAT file; ``path`` only names it in errors."""
-    path = str(path)
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    while lines and not lines[-1].strip():
-        lines.pop()
-
-    def field(k: int, what: str) -> str:
-        if k >= len(lines):
-            raise LDTFormatError(f"file ends before {what}", path, len(lines))
-        return lines[k]
-
-    # Read the header, one field per line
+def _read_header(lines: _Lines) -> dict:
+    """Lines 1-25, one field per line: text fields stripped, numbers parsed."""
     h: dict = {}
     for k, name in enumerate(_HEADER):
-        s = field(k, name)
+        s = lines.field(k, name)
         if name in _TEXT:
             h[name] = s.strip()
             continue
-        v = _number(s, name, path, k + 1)
+        v = _number(s, name, lines.path, k + 1)
         if name in _INT:
             if v != round(v):
-                raise LDTFormatError(f"{name} must be an integer, got {v}", path, k + 1)
+                raise LDTFormatError(f"{name} must be an integer, got {v}", lines.path, k + 1)
             v = int(round(v))
         h[name] = v
-    k = len(_HEADER)
-    n_sets = int(_number(field(k, "number of lamp sets"), "number of lamp sets", path, k + 1))
+    return h
+
+
+def _read_lamp_sets(lines: _Lines, k: int) -> tuple[list[LampSet], int]:
+    """The lamp sets from line k + 1 (their count, then six lines each), and the next line."""
+    path = lines.path
+    what = "number of lamp sets"
+    n_sets = int(_number(lines.field(k, what), what, path, k + 1))
     if not 1 <= n_sets <= 20:
         raise LDTFormatError(f"number of lamp sets must be 1..20, got {n_sets}", path, k + 1)
     k += 1
     sets = []
     for _ in range(n_sets):
-        f = [field(k + j, "lamp set data") for j in range(6)]
+        f = [lines.field(k + j, "lamp set data") for j in range(6)]
         sets.append(
             LampSet(
                 n_lamps=int(_number(f[0], "number of lamps", path, k + 1)),
@@ -180,9 +204,11 @@ def parse_ldt(text: str, path: str | Path = "<string>", lamp_set: int = 0) -> Ph
             )
         )
         k += 6
+    return sets, k
 
-    # Read the numbers: direct ratios, C angles, gamma angles, intensities
-    toks = [(t, k + 1 + j) for j, s in enumerate(lines[k:]) for t in s.split()]
+
+def _check_layout(h: dict, path: str) -> int:
+    """The number of stored C-planes, after checking Isym, Mc and Ng agree."""
     mc, ng, isym = h["mc"], h["ng"], h["isym"]
     if isym not in _ISYM:
         raise LDTFormatError(f"Isym must be 0..4, got {isym}", path, 3)
@@ -190,37 +216,13 @@ def parse_ldt(text: str, path: str | Path = "<string>", lamp_set: int = 0) -> Ph
         raise LDTFormatError(f"need Mc >= 1 and Ng >= 2, got Mc={mc}, Ng={ng}", path, 4)
     if (isym in (2, 3) and mc % 2) or (isym == 4 and mc % 4):
         raise LDTFormatError(f"Mc = {mc} does not divide as Isym = {isym} needs", path, 4)
-    n_planes = {0: mc, 1: 1, 2: mc // 2 + 1, 3: mc // 2 + 1, 4: mc // 4 + 1}[isym]
-    pos = 0
+    return {0: mc, 1: 1, 2: mc // 2 + 1, 3: mc // 2 + 1, 4: mc // 4 + 1}[isym]
 
-    def take(n: int, what: str) -> tuple[np.ndarray, int]:
-        nonlocal pos
-        if pos + n > len(toks):
-            raise LDTFormatError(
-                f"file ends after {len(toks) - pos} of the {n} {what}", path, len(lines)
-            )
-        vals = np.array([_number(t, what, path, ln) for t, ln in toks[pos : pos + n]])
-        first = toks[pos][1]
-        pos += n
-        return vals, first
 
-    direct_ratios, _ = take(10, "direct ratios")
-    c_all, c_line = take(mc, "C-plane angles")
-    gamma, g_line = take(ng, "gamma angles")
-    detail = f"intensities ({n_planes} C-planes x {ng} gamma angles, Isym {isym})"
-    inten, i_line = take(n_planes * ng, detail)
-    if pos < len(toks):
-        log.warning("%s: ignored %d tokens after the intensities", path, len(toks) - pos)
-    if np.any(np.diff(gamma) <= 0) or gamma[0] < -ANGLE_TOL_DEG or gamma[-1] > 180.001:
-        raise LDTFormatError("gamma angles must ascend within 0..180", path, g_line)
-    if mc > 1 and np.any(np.diff(c_all) <= 0):
-        raise LDTFormatError("C-plane angles must be strictly ascending", path, c_line)
-    inten = inten.reshape(n_planes, ng)
-    if not np.all(np.isfinite(inten)) or inten.min() < 0:
-        raise LDTFormatError("intensities must be finite and non-negative", path, i_line)
-
-    # Select the stored planes and bring them to the PhotometricTable convention
-    sym = _ISYM[isym]
+def _stored_planes(h: dict, c_all, inten, path: str, c_line: int):
+    """The stored planes' C angles in the ``PhotometricTable`` convention (Isym 3 mirrored by
+    C -> 180 - C onto C90..C270) and their intensities, checked against the Isym's range."""
+    mc, isym, n_planes = h["mc"], h["isym"], len(inten)
     if isym == 1:
         phi = np.array([0.0])
     elif isym == 3:
@@ -230,7 +232,7 @@ def parse_ldt(text: str, path: str | Path = "<string>", lamp_set: int = 0) -> Ph
         phi, inten = phi[order], inten[order]
     else:
         phi = c_all[:n_planes]
-    want = {2: (0, 180), 3: (90, 270), 4: (0, 90)}.get(isym)
+    want = _STORED_RANGE.get(isym)
     if want and not (abs(phi[0] - want[0]) < 1e-3 and abs(phi[-1] - want[1]) < 1e-3):
         raise LDTFormatError(
             f"Isym {isym} needs stored C-planes {want[0]}..{want[1]}, the C angles give "
@@ -240,37 +242,68 @@ def parse_ldt(text: str, path: str | Path = "<string>", lamp_set: int = 0) -> Ph
         )
     if isym == 0 and (phi[0] < -ANGLE_TOL_DEG or phi[-1] >= 360.0 - ANGLE_TOL_DEG):
         raise LDTFormatError("Isym 0 needs C angles in [0, 360)", path, c_line)
+    return phi, inten
 
-    # Scale cd/klm to candela with the chosen lamp set
-    if not 0 <= lamp_set < n_sets:
-        raise LDTFormatError(f"lamp_set {lamp_set} not in the file's {n_sets} sets", path)
-    flux = sets[lamp_set].flux_lm
-    if flux <= 0:
-        log.warning("%s: lamp set %d has flux %g: candela left in cd/klm", path, lamp_set, flux)
-    scale = h["cfli"] * (flux / 1000.0 if flux > 0 else 1.0)
-    metadata = {
+
+def _metadata(h: dict, path: str, sets: list[LampSet], lamp_set: int, ratios, flux) -> dict:
+    """The format details a ``PhotometricTable`` keeps of a EULUMDAT file."""
+    return {
         "format": "LDT",
         "source": path,
         **{k: v for k, v in h.items() if k not in _TEXT},
         "lamp_sets": sets,
         "lamp_set": lamp_set,
-        "direct_ratios": direct_ratios.tolist(),
+        "direct_ratios": ratios.tolist(),
         "lor": h["lorl_percent"] / 100.0,
         "candela_scale": "cd" if flux > 0 else "cd/klm",
         "width_m": h["width_mm"] / 1000.0,
         "length_m": h["length_mm"] / 1000.0,
         "height_m": h["height_mm"] / 1000.0,
     }
+
+
+def parse_ldt(text: str, path: str | Path = "<string>", lamp_set: int = 0) -> PhotometricTable:
+    """Parse the text of a EULUMDAT file; ``path`` only names it in errors."""
+    path = str(path)
+    lines = _Lines(text, path)
+    h = _read_header(lines)
+    sets, k = _read_lamp_sets(lines, len(_HEADER))
+
+    # Read the numbers: direct ratios, C angles, gamma angles, intensities
+    n_planes = _check_layout(h, path)
+    ng = h["ng"]
+    tok = _Tokens(lines, k)
+    direct_ratios, _ = tok.take(10, "direct ratios")
+    c_all, c_line = tok.take(h["mc"], "C-plane angles")
+    gamma, g_line = tok.take(ng, "gamma angles")
+    detail = f"intensities ({n_planes} C-planes x {ng} gamma angles, Isym {h['isym']})"
+    inten, i_line = tok.take(n_planes * ng, detail)
+    if tok.pos < len(tok.items):
+        log.warning("%s: ignored %d tokens after the intensities", path, len(tok.items) - tok.pos)
+    if np.any(np.diff(gamma) <= 0) or gamma[0] < -ANGLE_TOL_DEG or gamma[-1] > 180.001:
+        raise LDTFormatError("gamma angles must ascend within 0..180", path, g_line)
+    if h["mc"] > 1 and np.any(np.diff(c_all) <= 0):
+        raise LDTFormatError("C-plane angles must be strictly ascending", path, c_line)
+    inten = inten.reshape(n_planes, ng)
+    if not np.all(np.isfinite(inten)) or inten.min() < 0:
+        raise LDTFormatError("intensities must be finite and non-negative", path, i_line)
+    phi, inten = _stored_planes(h, c_all, inten, path, c_line)
+
+    # Scale cd/klm to candela with the chosen lamp set
+    if not 0 <= lamp_set < len(sets):
+        raise LDTFormatError(f"lamp_set {lamp_set} not in the file's {len(sets)} sets", path)
+    flux = sets[lamp_set].flux_lm
+    if flux <= 0:
+        log.warning("%s: lamp set %d has flux %g: candela left in cd/klm", path, lamp_set, flux)
+    scale = h["cfli"] * (flux / 1000.0 if flux > 0 else 1.0)
+    metadata = _metadata(h, path, sets, lamp_set, direct_ratios, flux)
     keywords = {k: h[k] for k in _TEXT if h[k]}
     declared = flux if flux > 0 else None
+    sym = _ISYM[h["isym"]]
     return PhotometricTable(gamma, phi, (inten * scale).T.copy(), sym, declared, keywords, metadata)
 
 
 # --- writing --------------------------------------------------------------------------------
-
-
-def _num(x: float) -> str:
-    return np.format_float_positional(float(x), unique=True, trim="-")
 
 
 def _step(a: np.ndarray) -> float:
@@ -279,6 +312,105 @@ def _step(a: np.ndarray) -> float:
         return 0.0
     d = np.diff(a)
     return float(d[0]) if np.allclose(d, d[0], rtol=0, atol=1e-9) else 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class _LampPhotometry:
+    """What a written file's intensities (cd/klm) are relative to: its lamp sets, the flux of
+    the one used, the light output ratio (%) and the intensity conversion factor CFLI."""
+
+    sets: list[LampSet]
+    lamp_flux: float
+    lorl: float
+    cfli: float
+
+
+def _write_isym(table: PhotometricTable, p_full: np.ndarray) -> int:
+    """The Isym of the table's symmetry; 0 where its C angles don't split as Isym 3 needs."""
+    isym = {v: k for k, v in _ISYM.items()}[table.symmetry]
+    mc = p_full.size
+    if isym == 3 and not (
+        mc % 4 == 0 and abs(p_full[3 * mc // 4] - 270) < 1e-6 and abs(p_full[mc // 4] - 90) < 1e-6
+    ):
+        log.warning("C angles do not split as Isym 3 needs: writing Isym 0")
+        isym = 0
+    return isym
+
+
+def _stored_indices(isym: int, mc: int) -> np.ndarray:
+    """Indices into the full C-planes of those an Isym stores, in file order."""
+    return {
+        0: np.arange(mc),
+        1: np.array([0]),
+        2: np.arange(mc // 2 + 1),
+        3: (3 * mc // 4 + np.arange(mc // 2 + 1)) % mc,
+        4: np.arange(mc // 4 + 1),
+    }[isym]
+
+
+def _lamp_photometry(table: PhotometricTable, flux: float) -> _LampPhotometry:
+    """The lamp sets of a table read from an LDT file in cd; else one lamp set of the table's
+    own flux (LORL 100 %, CFLI 1)."""
+    md = table.metadata
+    if md.get("format") == "LDT" and md.get("candela_scale") == "cd":
+        sets = list(md["lamp_sets"])
+        return _LampPhotometry(
+            sets, sets[md.get("lamp_set", 0)].flux_lm, md["lorl_percent"], md["cfli"]
+        )
+    lamp_flux = flux if flux > 0 else 1000.0
+    sets = [LampSet(1, "relight reconstruction", lamp_flux, "", "", 0.0)]
+    return _LampPhotometry(sets, lamp_flux, 100.0, 1.0)
+
+
+def _header_rows(
+    table: PhotometricTable, path: str | Path, isym: int, p_full: np.ndarray, names: dict
+) -> list[str]:
+    """Lines 1-21 of the file: identity, symmetry, grid, dimensions (``names``: the default
+    company and luminaire name)."""
+    md, g = table.metadata, table.gamma_deg
+
+    def text(key: str, default: str = "") -> str:
+        val = table.keywords.get(key) or table.keywords.get(
+            LDT_TO_IES_KEYWORDS.get(key, ""), default
+        )
+        return str(val).replace("\n", " ")[:78]
+
+    def mm(key: str, metres: str) -> float:
+        return float(md.get(key, md.get(metres, 0.0) * 1000.0))
+
+    return [
+        text("company", names["company"]),
+        str(int(md.get("ityp", 1 if isym == 1 else 0 if isym == 0 else 3))),
+        str(isym),
+        str(p_full.size),
+        format_number(_step(p_full)),
+        str(g.size),
+        format_number(_step(g)),
+        text("report_number"),
+        text("luminaire_name", names["luminaire_name"]),
+        text("luminaire_number"),
+        text("file_name", Path(path).name),
+        text("date_user"),
+        format_number(mm("length_mm", "length_m")),
+        format_number(mm("width_mm", "width_m")),
+        format_number(mm("height_mm", "height_m")),
+        *(format_number(md.get(k, 0.0)) for k in _HEADER[15:21]),
+    ]
+
+
+def _lamp_rows(sets: list[LampSet]) -> list[str]:
+    """The lamp sets' count and six lines each."""
+    rows = [str(len(sets))]
+    for s in sets:
+        rows += [
+            str(s.n_lamps),
+            s.lamp_type,
+            format_number(s.flux_lm),
+            s.colour_temperature,
+            s.colour_rendering,
+            format_number(s.watts),
+        ]
+    return rows
 
 
 def write_ldt(
@@ -291,85 +423,26 @@ def write_ldt(
     luminaire_name: str = "relight reconstruction",
 ) -> PhotometricTable:
     """Write a EULUMDAT file (see the module docstring); returns the table written."""
-    if isinstance(source, Goniometric):
-        table = goniometric_to_table(source, channel, units_per_candela)
-    elif isinstance(source, PhotometricTable):
-        table = source
-    else:
-        raise TypeError(f"write_ldt takes a Goniometric or PhotometricTable, got {type(source)}")
-    md = table.metadata
+    table = table_to_write(source, "write_ldt", channel, units_per_candela)
     p_full, c_full = table.expanded()
-    isym = {v: k for k, v in _ISYM.items()}[table.symmetry]
-    mc = p_full.size
-    if isym == 3 and not (
-        mc % 4 == 0 and abs(p_full[3 * mc // 4] - 270) < 1e-6 and abs(p_full[mc // 4] - 90) < 1e-6
-    ):
-        log.warning("C angles do not split as Isym 3 needs: writing Isym 0")
-        isym = 0
-    stored = {
-        0: np.arange(mc),
-        1: np.array([0]),
-        2: np.arange(mc // 2 + 1),
-        3: (3 * mc // 4 + np.arange(mc // 2 + 1)) % mc,
-        4: np.arange(mc // 4 + 1),
-    }[isym]
+    isym = _write_isym(table, p_full)
     g = table.gamma_deg
     flux = float(integrate_table(g, p_full, c_full).value)
     down = float(integrate_table(g, p_full, c_full * (g < 90.0)[:, None]).value)
-    if md.get("format") == "LDT" and md.get("candela_scale") == "cd":
-        sets = list(md["lamp_sets"])
-        cfli, lorl = md["cfli"], md["lorl_percent"]
-        lamp_flux = sets[md.get("lamp_set", 0)].flux_lm
-    else:
-        lamp_flux = flux if flux > 0 else 1000.0
-        sets = [LampSet(1, "relight reconstruction", lamp_flux, "", "", 0.0)]
-        cfli, lorl = 1.0, 100.0
-    rel = c_full[:, stored] / (cfli * lamp_flux / 1000.0)
-
-    def text(key: str, default: str = "") -> str:
-        ies = {"company": "MANUFAC", "luminaire_name": "LUMINAIRE"}
-        ies |= {"luminaire_number": "LUMCAT", "report_number": "TEST"}
-        val = table.keywords.get(key) or table.keywords.get(ies.get(key, ""), default)
-        return str(val).replace("\n", " ")[:78]
-
-    def mm(key: str, metres: str) -> float:
-        return float(md.get(key, md.get(metres, 0.0) * 1000.0))
-
-    rows = [
-        text("company", company),
-        str(int(md.get("ityp", 1 if isym == 1 else 0 if isym == 0 else 3))),
-        str(isym),
-        str(mc),
-        _num(_step(p_full)),
-        str(g.size),
-        _num(_step(g)),
-        text("report_number"),
-        text("luminaire_name", luminaire_name),
-        text("luminaire_number"),
-        text("file_name", Path(path).name),
-        text("date_user"),
-        _num(mm("length_mm", "length_m")),
-        _num(mm("width_mm", "width_m")),
-        _num(mm("height_mm", "height_m")),
-        *(_num(md.get(k, 0.0)) for k in _HEADER[15:21]),
-        _num(100.0 * down / flux if flux > 0 else 0.0),
-        _num(lorl),
-        _num(cfli),
-        _num(md.get("tilt_deg", 0.0)),
-        str(len(sets)),
+    lamps = _lamp_photometry(table, flux)
+    rel = c_full[:, _stored_indices(isym, p_full.size)] / (lamps.cfli * lamps.lamp_flux / 1000.0)
+    names = {"company": company, "luminaire_name": luminaire_name}
+    rows = _header_rows(table, path, isym, p_full, names)
+    rows += [
+        format_number(100.0 * down / flux if flux > 0 else 0.0),
+        format_number(lamps.lorl),
+        format_number(lamps.cfli),
+        format_number(table.metadata.get("tilt_deg", 0.0)),
     ]
-    for s in sets:
-        rows += [
-            str(s.n_lamps),
-            s.lamp_type,
-            _num(s.flux_lm),
-            s.colour_temperature,
-            s.colour_rendering,
-            _num(s.watts),
-        ]
-    rows += [_num(x) for x in md.get("direct_ratios", [0.0] * 10)]
-    rows += [_num(x) for x in p_full] + [_num(x) for x in g]
-    rows += [_num(x) for x in rel.T.ravel()]
+    rows += _lamp_rows(lamps.sets)
+    rows += [format_number(x) for x in table.metadata.get("direct_ratios", [0.0] * 10)]
+    rows += [format_number(x) for x in p_full] + [format_number(x) for x in g]
+    rows += [format_number(x) for x in rel.T.ravel()]
     Path(path).write_text("\r\n".join(rows) + "\r\n", encoding="latin-1", errors="replace")
-    log.info("wrote %s: Isym %d, %d C-planes x %d gamma angles", path, isym, mc, g.size)
+    log.info("wrote %s: Isym %d, %d C-planes x %d gamma angles", path, isym, p_full.size, g.size)
     return table

@@ -1,5 +1,5 @@
-"""Sampling shared by every section: the light's jittered grid, tangent frames, and
-cosine-weighted hemisphere directions.
+"""Sampling shared by every section: the light's jittered grid, tangent frames,
+cosine-weighted hemisphere directions, and stratified points on triangles.
 
 The jittered light grid is section 3.1 of Grosch, Müller, Kresse 2003: visibility of the light
 is ray cast to "a few rays placed around the light source position in a jittered grid [...]
@@ -13,6 +13,10 @@ number of shadow rays.
 Hemisphere directions are cosine-weighted by Malley's method (uniform disc, projected up),
 each jittered in its stratum of an m x m grid of the unit square: the final gather of the
 render and of the insertion's indirect change both use them.
+
+Points on triangles (form factors, a patch's light measurement, an object's shadow) are
+stratified in the unit square (a jittered m x m grid, or a Latin hypercube for other counts)
+and mapped by the area-preserving warp (:func:`triangle_strata`).
 """
 
 from __future__ import annotations
@@ -225,9 +229,29 @@ def cosine_directions(
     i, j = np.divmod(np.asarray(stratum), m)
     u1 = (i + rng.random(i.shape[0])) / m
     phi = (2.0 * math.pi / m) * (j + rng.random(i.shape[0]))
+    return malley_directions(u1, phi, (t1, t2, n))
+
+
+def malley_directions(
+    u1: np.ndarray, phi: np.ndarray, frames: tuple[np.ndarray, np.ndarray, np.ndarray]
+) -> np.ndarray:
+    """Malley's method: the disc point (sqrt(u1), phi) projected up onto the hemisphere.
+
+    Parameters
+    ----------
+    u1 : float array (...), in [0, 1): squared radius on the unit disc
+    phi : float array (...), radians: angle on the disc
+    frames : (t1, t2, n), float arrays (..., 3) broadcasting with ``u1[..., None]``:
+        orthonormal tangents and the unit normal
+
+    Returns
+    -------
+    float64 (..., 3) unit directions, cosine-weighted when (u1, phi / 2 pi) is uniform.
+    """
+    t1, t2, n = frames
     r = np.sqrt(u1)
     z = np.sqrt(np.maximum(1.0 - u1, 0.0))
-    return (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2 + z[:, None] * n
+    return (r * np.cos(phi))[..., None] * t1 + (r * np.sin(phi))[..., None] * t2 + z[..., None] * n
 
 
 def cosine_directions_about(
@@ -236,3 +260,79 @@ def cosine_directions_about(
     """:func:`cosine_directions` about unit normals (N, 3), their tangents made here."""
     t1, t2 = tangent_frames(normals)
     return cosine_directions((t1, t2, normals), stratum, m, rng)
+
+
+def unit_square_strata(
+    n: int, count: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """n stratified points in the unit square, float64 (count, n) each for u1 and u2.
+
+    A jittered m x m grid when n = m^2 (point k in cell divmod(k, m)), else a Latin
+    hypercube (n strata along each axis, paired by a random permutation per row).
+    """
+    m = math.isqrt(n)
+    if m * m == n:
+        i, j = np.divmod(np.arange(n), m)
+        return (i + rng.random((count, n))) / m, (j + rng.random((count, n))) / m
+    perm = np.argsort(rng.random((count, n)), axis=1)
+    u1 = (np.arange(n) + rng.random((count, n))) / n
+    u2 = (perm + rng.random((count, n))) / n
+    return u1, u2
+
+
+def triangle_strata(triangles: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """n stratified uniform points on each triangle, float64 (M, n, 3), metres.
+
+    :func:`unit_square_strata` mapped by the area-preserving warp
+    p = (1 - sqrt(u1)) v0 + sqrt(u1) (1 - u2) v1 + sqrt(u1) u2 v2.
+
+    Parameters
+    ----------
+    triangles : float array (M, 3, 3), metres
+    n : int >= 1, points per triangle (a square m^2 gives a jittered m x m grid)
+    rng : numpy Generator
+    """
+    tri = np.asarray(triangles, dtype=np.float64)
+    u1, u2 = unit_square_strata(n, tri.shape[0], rng)
+    s = np.sqrt(u1)
+    w = np.stack([1.0 - s, s * (1.0 - u2), s * u2], axis=-1)  # (M, n, 3) barycentrics
+    return np.matmul(w, tri)
+
+
+def stratified_triangle_points(
+    triangles: np.ndarray, m: int, rng: np.random.Generator
+) -> np.ndarray:
+    """m x m stratified uniform points on each triangle (jittered grid, area-preserving warp).
+
+    Parameters
+    ----------
+    triangles : float array (M, 3, 3), metres
+    m : int, strata per side (m*m points)
+    rng : numpy Generator
+
+    Returns
+    -------
+    float64 (M, m*m, 3) points, metres.
+    """
+    return triangle_strata(triangles, m * m, rng)
+
+
+def cone_directions(
+    axis: np.ndarray, cos_max: np.ndarray, m: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Uniform unit directions (N, 3) in cones of half-angle cosine ``cos_max`` (N,) about unit
+    ``axis`` (N, 3), the n-th direction jittered in stratum n mod m*m of an m x m grid (the
+    final gather toward an inserted object's bounding sphere)."""
+    n = axis.shape[0]
+    i, j = np.divmod(np.arange(n) % (m * m), m)
+    u1 = (i + rng.random(n)) / m
+    u2 = (j + rng.random(n)) / m
+    cos_t = 1.0 - u1 * (1.0 - cos_max)
+    sin_t = np.sqrt(np.maximum(1.0 - cos_t**2, 0.0))
+    phi = 2.0 * math.pi * u2
+    t1, t2 = tangent_frames(axis)
+    return (
+        (sin_t * np.cos(phi))[:, None] * t1
+        + (sin_t * np.sin(phi))[:, None] * t2
+        + (cos_t[:, None] * axis)
+    )

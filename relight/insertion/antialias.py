@@ -3,8 +3,11 @@
 Grosch, Müller, Kresse 2003, section 4: "we subdivide pixels into subpixels and search pixels
 with at least one virtual subpixel. The differential rendering is done for all subpixels and
 as a result, the average value is displayed", with the indirect light of the real sub-pixels
-taken at the pixel's centre (from the Pixel Data Array). This module finds those pixels and
-averages their sub-pixels; the radiances come from :mod:`relight.insertion.differential`.
+taken at the pixel's centre (from the Pixel Data Array). This module finds those pixels
+(:func:`pixels_touching_objects`, :func:`trace_subpixels`), computes the change at their real
+sub-pixels (:func:`real_subpixel_change`) and the objects' own radiance at the virtual ones
+(:func:`shade_objects`), and averages them (:func:`resolve`); the pass is run by
+:func:`relight.insertion.differential.insert_objects`.
 
 A pixel's k x k sub-pixels sit at the regular centres of
 :meth:`relight.core.cameras.ViewCamera.pixel_centers` (k = 1: the pixel's centre). Its composite
@@ -20,12 +23,20 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from relight.core.cameras import ViewCamera
-from relight.insertion.shadow_rays import direct_visibility
+from relight.insertion.direct_visibility import direct_visibility
+from relight.insertion.inserted_object import InsertedObject
+from relight.insertion.request import InsertionScene
+from relight.insertion.shadow_rays import direct_change
+from relight.insertion.shadow_segments import dot_rows
 from relight.transport.raycast import CompositeCaster
+
+if TYPE_CHECKING:
+    from relight.insertion.indirect_change import IndirectChange
 
 FOOTPRINT_MARGIN_PX = 1
 """Pixels added around the objects' projected bounds before sub-pixels are traced."""
@@ -110,7 +121,7 @@ def footprint(
     return v0, v1, u0, u1
 
 
-def _subpixel_rays(camera: ViewCamera, pixels: np.ndarray, k: int):
+def _subpixel_rays(camera: ViewCamera, pixels: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """World rays (origins, unit directions) through the k x k sub-pixels of the pixels."""
     v, u = np.divmod(pixels, camera.width)
     offsets = (np.arange(k) + 0.5) / k
@@ -121,7 +132,9 @@ def _subpixel_rays(camera: ViewCamera, pixels: np.ndarray, k: int):
     return camera.pixel_rays(uv)
 
 
-def _meets_objects(camera: ViewCamera, pixels: np.ndarray, k: int, caster) -> np.ndarray:
+def _meets_objects(
+    camera: ViewCamera, pixels: np.ndarray, k: int, caster: CompositeCaster
+) -> np.ndarray:
     """bool (M,): some k x k sub-pixel ray of each pixel meets an inserted object."""
     o, d = _subpixel_rays(camera, pixels, int(k))
     meets = np.zeros(o.shape[0], bool)
@@ -259,11 +272,61 @@ def resolve(
     return sub.mean(axis=1), np.sqrt(var.sum(axis=1)) / kk, hits.virtual.mean(axis=1)
 
 
+def real_subpixel_change(
+    hits: SubpixelHits,
+    scene: InsertionScene,
+    reflectance_per_face: np.ndarray,
+    centre: tuple[np.ndarray, np.ndarray],
+    n_samples: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """dL = L_with - L_without (M, k*k, 3) and its variance at the real sub-pixels of
+    ``hits``, and the rays cast.
+
+    A real sub-pixel's direct change is its own (shadow rays, a pixel's ``n_samples`` dealt
+    out over its sub-pixels); its indirect change is its pixel centre's (paper, section 4):
+    ``centre`` = (pixels (T,), sorted flat indices, and their dE (T, 3)), 0 at other pixels.
+    ``reflectance_per_face``: float64 (n_faces, 3), the albedo of every scene triangle.
+    """
+    k = hits.k
+    rows, cols = np.nonzero(hits.real)
+    dL_real = np.zeros(hits.geom.shape + (3,))
+    var_real = np.zeros(hits.geom.shape + (3,))
+    if rows.size == 0:
+        return dL_real, var_real, 0
+    prim = hits.prim[rows, cols]
+    n_sub = scene.scene.face_normals[prim].copy()
+    n_sub[np.einsum("ij,ij->i", n_sub, hits.direction[rows, cols]) > 0] *= -1.0
+    keys = (1 << 46) + hits.pixel[rows] * k * k + cols
+    d_sub = direct_change(
+        hits.point[rows, cols],
+        n_sub,
+        keys,
+        -(-int(n_samples) // (k * k)),
+        scene.light,
+        scene.instances,
+        scene.scene,
+        scene.ray_offset_m,
+    )
+    rho_sub = reflectance_per_face[prim]
+    # The indirect light of a real sub-pixel: its pixel centre's
+    pixels, dE_centre = centre
+    at = np.searchsorted(pixels, hits.pixel[rows])
+    known = at < pixels.size
+    known[known] = pixels[at[known]] == hits.pixel[rows][known]
+    dE_ind_c = np.zeros((rows.size, 3))
+    dE_ind_c[known] = dE_centre[at[known]]
+    dL_real[rows, cols] = rho_sub / math.pi * (d_sub.dE + dE_ind_c)
+    var_real[rows, cols] = (rho_sub / math.pi) ** 2 * d_sub.stderr**2
+    return dL_real, var_real, d_sub.rays
+
+
 # ----------------------------------------------------------------------------------------
 # The objects' own radiance at their sub-pixels
 
 
-def interpolate_faces(faces: np.ndarray, vertex_values: np.ndarray, tri: np.ndarray, u, v):
+def interpolate_faces(
+    faces: np.ndarray, vertex_values: np.ndarray, tri: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> np.ndarray:
     """Vertex values (V, C) interpolated at barycentrics (u, v) of faces ``tri`` (N,)."""
     corner = np.take(faces, tri, axis=0)
     u = np.asarray(u, np.float64)[:, None]
@@ -274,7 +337,7 @@ def interpolate_faces(faces: np.ndarray, vertex_values: np.ndarray, tri: np.ndar
     return out
 
 
-def object_shading_normals(obj) -> np.ndarray:
+def object_shading_normals(obj: InsertedObject) -> np.ndarray:
     """Unit vertex normals (V, 3) in world: area-weighted face normals, outward."""
     tri = obj.vertices[obj.faces]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # 2 x area x normal
@@ -291,22 +354,16 @@ def object_shading_normals(obj) -> np.ndarray:
 
 
 def shade_objects(
-    hits,
-    objects: list,
-    change,
-    light,
-    everything: CompositeCaster,
-    n_samples: int,
-    ray_offset_m: float,
+    hits: SubpixelHits, scene: InsertionScene, change: IndirectChange | None, n_samples: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """L_with (M, k*k, 3) and its variance at the virtual sub-pixels of ``hits``
-    (:class:`relight.insertion.antialias.SubpixelHits`): direct light by shadow rays (the objects'
-    and
-    the scene's shadows; a pixel's ``n_samples`` rays dealt out over its sub-pixels), indirect
-    light interpolated from the gathered object vertices."""
+    """L_with (M, k*k, 3) and its variance at the virtual sub-pixels of ``hits``: direct light
+    by shadow rays (the objects' and the scene's shadows; a pixel's ``n_samples`` rays dealt
+    out over its sub-pixels), indirect light interpolated from the gathered object vertices
+    (``change``: :class:`relight.insertion.indirect_change.IndirectChange`, or None)."""
     M, kk = hits.geom.shape
     L = np.zeros((M * kk, 3))
     var = np.zeros((M * kk, 3))
+    objects, light = scene.objects, scene.light
     start = np.concatenate([[0], np.cumsum([len(o.faces) for o in objects])])
     geom = hits.geom.reshape(-1)
     for k, obj in enumerate(objects):
@@ -317,8 +374,8 @@ def shade_objects(
         prim = np.take(hits.prim, flat)
         u, v = np.take(hits.u, flat), np.take(hits.v, flat)
         normal = interpolate_faces(obj.faces, object_shading_normals(obj), prim, u, v)
-        normal /= np.maximum(np.sqrt(_dot_rows(normal, normal)), 1e-300)[:, None]
-        towards = _dot_rows(normal, np.take(hits.direction.reshape(-1, 3), flat, axis=0)) > 0
+        normal /= np.maximum(np.sqrt(dot_rows(normal, normal)), 1e-300)[:, None]
+        towards = dot_rows(normal, np.take(hits.direction.reshape(-1, 3), flat, axis=0)) > 0
         normal[towards] *= -1.0
         keys = (1 << 45) + (np.take(hits.pixel, rows) * kk + cols) * 8 + k
         # The light's intensity once per pixel (toward the mean of its sub-pixels' points)
@@ -327,9 +384,9 @@ def shade_objects(
         inv = np.cumsum(np.diff(rows, prepend=rows[0]) > 0)
         count = np.diff(np.append(first, rows.size))
         mean = np.add.reduceat(pts, first, axis=0) / count[:, None]
-        to_light = light.sampler.position - mean
-        to_light /= np.sqrt(_dot_rows(to_light, to_light))[:, None]
-        I_px = np.asarray(light.intensity_fn(-to_light), np.float64)
+        to_light = light.position_in_world - mean
+        to_light /= np.sqrt(dot_rows(to_light, to_light))[:, None]
+        I_px = np.asarray(light.intensity_world(-to_light), np.float64)
         # The pixel's shadow rays are dealt out over its sub-pixels
         E_dir, se_dir, _ = direct_visibility(
             pts,
@@ -337,8 +394,8 @@ def shade_objects(
             keys,
             max(1, -(-int(n_samples) // kk)),
             light,
-            everything,
-            ray_offset_m,
+            scene.everything,
+            scene.ray_offset_m,
             intensity=np.take(I_px, inv, axis=0),
         )
         var_E = se_dir * se_dir
@@ -351,8 +408,3 @@ def shade_objects(
         L[flat] = scale * E_dir
         var[flat] = scale**2 * var_E
     return L.reshape(M, kk, 3), var.reshape(M, kk, 3)
-
-
-def _dot_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot products (N,) of (N, 3) arrays."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]

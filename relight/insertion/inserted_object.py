@@ -1,11 +1,9 @@
 """A virtual object to insert into a photograph: a closed mesh, an albedo and a placement.
 
-Grosch, Müller, Kresse 2003, sections 3 and 4 (:mod:`relight.insertion.differential`). This module
-holds
-what insertion knows of an object by itself: its mesh turned outward and keyed by a digest
-(its BVH, built once in its own frame, is reused when it only moves), its world geometry and
-bounds, and the placement of the bundle's ``place`` requests on a surface.
-"""
+Grosch, Müller, Kresse 2003, sections 3 and 4 (:mod:`relight.insertion.differential`). This
+module holds what insertion knows of an object by itself: its mesh turned outward and keyed
+by a digest (its BVH, built once in its own frame, is reused when it only moves), its world
+geometry and bounds, and the placement of the bundle's ``place`` requests on a surface."""
 
 from __future__ import annotations
 
@@ -108,7 +106,9 @@ class InsertedObject:
         return v.min(axis=0), v.max(axis=0)
 
 
-def build_instances(objects: list[InsertedObject], cache: dict | None = None):
+def build_instances(
+    objects: list[InsertedObject], cache: dict | None = None
+) -> list[ObjectInstance]:
     """One :class:`ObjectInstance` per object, its BVH built once per mesh in its own frame
     (``cache``: ``mesh_key`` -> RayCaster, reused when an object is only moved)."""
     out = []

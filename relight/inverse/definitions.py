@@ -2,7 +2,8 @@
 
 :class:`InverseOptions` (the parameters of :func:`relight.inverse.inversion.reconstruct`, tabled
 in that module's docstring), :class:`LightGeometry` (the light's geometric term at every patch,
-from :func:`relight.inverse.light_geometry.light_geometry`), :class:`Reconstruction` (what the
+from :func:`relight.inverse.light_geometry.light_geometry`), :class:`InversionInputs` (the
+measurements and the lit patches every step reads), :class:`Reconstruction` (what the
 inversion recovers) and :class:`ClampCounter` (its count of non-physical intermediates). They
 live apart from the steps so that the light geometry, the propagation, the joint refinement
 and the outer loop share one definition of each without importing one another.
@@ -58,6 +59,33 @@ class LightGeometry:
     G: np.ndarray
     lit_fraction: np.ndarray
     distance_m: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class InversionInputs:
+    """The inversion's inputs, checked, as float64 arrays (K polygons, P patches): what every
+    step of :func:`relight.inverse.inversion.reconstruct` reads.
+
+    polygon : int (P,); names : K polygon names; area : (K,) m²; seen_poly : (K,) polygons
+    some view shows; B, B_err : (P, 3); seen : (P,); F : (P, P); free : (P,) free fraction,
+    floored; lit, full : (P,) patches the light shines on (fully); known : the polygon of
+    known reflectance ``rho_known`` (3,)
+    """
+
+    polygon: np.ndarray
+    names: list[str]
+    area: np.ndarray
+    seen_poly: np.ndarray
+    B: np.ndarray
+    B_err: np.ndarray
+    seen: np.ndarray
+    F: np.ndarray
+    free: np.ndarray
+    geo: LightGeometry
+    lit: np.ndarray
+    full: np.ndarray
+    known: int
+    rho_known: np.ndarray
 
 
 @dataclasses.dataclass(frozen=True)

@@ -59,7 +59,7 @@ Modules: :mod:`relight.inverse.definitions` (options, result types, error),
 :mod:`relight.inverse.light_geometry`
 (G, the directions and the free fraction), :mod:`relight.inverse.propagation` (EQ1, EQ2, steps
 1-2), :mod:`relight.inverse.joint` (step 3) and this one (steps 4-5, the outer loop, the errors
-and flags: :func:`reconstruct`). Every name above stays importable from here.
+and flags: :func:`reconstruct`).
 """
 
 from __future__ import annotations
@@ -69,40 +69,28 @@ import logging
 
 import numpy as np
 
-from relight.core.goniometric import Goniometric, GoniometricError, frame_from_samples
+from relight.core.artifacts.patches import Patches
+from relight.core.goniometric import Goniometric, GoniometricError
+from relight.core.goniometric_fit import beam_aligned_luminaire_from_world, fit_samples
 from relight.inverse.definitions import (
-    MAD_TO_SIGMA,
     MIN_G,
     ClampCounter,
     InverseOptions,
     InverseRadiosityError,
+    InversionInputs,
     LightGeometry,
     Reconstruction,
 )
-from relight.inverse.joint import HUBER_C, REL_NOISE_FLOOR, refine_jointly
-from relight.inverse.light_geometry import free_fraction, light_geometry
+from relight.inverse.joint import refine_jointly
 from relight.inverse.propagation import eq1_intensity, eq2_reflectance, propagate, robust_mean
-from relight.transport.patch_split import Patches
 from relight.transport.radiosity_solver import solve_radiosity
 
-__all__ = [
-    "HUBER_C",
-    "MAD_TO_SIGMA",
-    "MIN_G",
-    "REL_NOISE_FLOOR",
-    "InverseOptions",
-    "InverseRadiosityError",
-    "LightGeometry",
-    "Reconstruction",
-    "eq1_intensity",
-    "eq2_reflectance",
-    "fit_goniometric",
-    "free_fraction",
-    "light_geometry",
-    "reconstruct",
-]
-
 logger = logging.getLogger(__name__)
+
+FREE_FLOOR = 0.05
+"""A patch's free fraction is floored at this (H of an almost buried patch stays finite)."""
+FORWARD_RHO_MAX = 0.999
+"""Reflectances of the forward fill are clamped below this (the solve must converge)."""
 
 
 def _forward_fill(F, B_meas, seen, polygon, rho_poly, E):
@@ -111,7 +99,7 @@ def _forward_fill(F, B_meas, seen, polygon, rho_poly, E):
     u, s = np.flatnonzero(~seen), np.flatnonzero(seen)
     if u.size:
         E_u = E[u] + F[np.ix_(u, s)] @ B_meas[s]
-        rho_u = np.clip(rho_poly[polygon[u]], 0.0, 0.999)
+        rho_u = np.clip(rho_poly[polygon[u]], 0.0, FORWARD_RHO_MAX)
         sol = solve_radiosity(
             F[np.ix_(u, u)], rho_u, E_u, method="gmres", tol=1e-5, raise_on_failure=False
         )
@@ -134,27 +122,220 @@ def _unseen_prior(opts: InverseOptions, rho_known, rho_rec, area_rec) -> np.ndar
 def fit_goniometric(
     dir_in_world: np.ndarray, I: np.ndarray, taper_deg: float = 20.0
 ) -> tuple[Goniometric, np.ndarray]:
-    """The goniometric of intensity samples and its frame ``luminaire_from_world``.
+    """The goniometric of intensity samples and its ``luminaire_from_world``.
 
-    The frame puts nadir on the samples' intensity-weighted mean direction (the world frame if
-    they have no dominant axis). Beyond the samples' coverage the table fades linearly to 0
-    over ``taper_deg``: no sample says the light shines there, and an intensity carried on
-    from the nearest samples would light surfaces (a ceiling above a downlight) it never lit.
+    The luminaire frame puts nadir on the samples' intensity-weighted mean direction (the
+    world frame if they have no dominant axis). Beyond the samples' coverage the table fades
+    linearly to 0 over ``taper_deg``: no sample says the light shines there, and an intensity
+    carried on from the nearest samples would light surfaces (a ceiling above a downlight) it
+    never lit.
     """
     try:
-        frame = frame_from_samples(dir_in_world, weights=I.sum(axis=1) + 1e-30)
+        luminaire_from_world = beam_aligned_luminaire_from_world(
+            dir_in_world, weights=I.sum(axis=1) + 1e-30
+        )
     except GoniometricError:
         logger.warning("intensity samples have no dominant axis: luminaire frame = world")
-        frame = np.eye(3)
-    d = dir_in_world @ frame.T
-    if len(I) < 3:  # from_samples needs 3: repeat the first, nudged
+        luminaire_from_world = np.eye(3)
+    d = dir_in_world @ luminaire_from_world.T
+    if len(I) < 3:  # fit_samples needs 3: repeat the first, nudged
         pad = 3 - len(I)
         d = np.vstack([d, d[:1] + np.array([[1e-3, 0, 0], [0, 1e-3, 0]])[:pad]])
         I = np.vstack([I, np.repeat(I[:1], pad, axis=0)])
-    g = Goniometric.from_samples(d, I)
+    g = fit_samples(d, I)
     beyond = np.maximum(g.nearest_sample_deg - g.coverage_deg, 0.0)
     fade = np.clip(1.0 - beyond / taper_deg, 0.0, 1.0)
-    return dataclasses.replace(g, rgb=g.rgb * fade[:, :, None]), frame
+    return dataclasses.replace(g, rgb=g.rgb * fade[:, :, None]), luminaire_from_world
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Pass:
+    """One outer pass (steps 1-4): the reflectances, the intensity samples and the goniometric
+    fitted to them, with the indirect irradiance H it used and the clamps it counted."""
+
+    H: np.ndarray
+    rho_p: np.ndarray
+    rho: np.ndarray
+    err: np.ndarray
+    done: np.ndarray
+    order: list[int]
+    samples: np.ndarray
+    prior: np.ndarray
+    I_s: np.ndarray
+    goniometric: Goniometric
+    luminaire_from_world: np.ndarray
+    counter: ClampCounter
+    rough: float | None
+
+
+def _check_inputs(patches: Patches, B, B_stderr, seen, F, known_rho):
+    """B, B_stderr, seen and the known reflectance as float64 / bool arrays, or an error."""
+    P = len(patches)
+    B = np.asarray(B, dtype=np.float64)
+    B_err = np.asarray(B_stderr, dtype=np.float64)
+    seen = np.asarray(seen, bool)
+    rho_known = np.asarray(known_rho, dtype=np.float64).reshape(3)
+    if B.shape != (P, 3) or B_err.shape != (P, 3) or seen.shape != (P,) or F.shape != (P, P):
+        raise InverseRadiosityError(
+            f"shapes disagree with {P} patches: B {B.shape}, B_stderr {B_err.shape}, "
+            f"seen {seen.shape}, F {F.shape}"
+        )
+    if not (rho_known.min() > 0 and rho_known.max() < 1):
+        raise InverseRadiosityError(f"known reflectance {rho_known} must lie in (0, 1)")
+    if not (np.isfinite(B).all() and np.isfinite(B_err).all()):
+        raise InverseRadiosityError("measured radiosities B or B_stderr are not finite")
+    return B, B_err, seen, rho_known
+
+
+def _check_anchor(patches: Patches, seen, lit, known_polygon: int, opts: InverseOptions) -> None:
+    """The known polygon must have a seen patch the light shines on."""
+    polygon = np.asarray(patches.polygon)
+    if not (lit & (polygon == known_polygon)).any():
+        n_seen = int((seen & (polygon == known_polygon)).sum())
+        why = (
+            "is seen in no view"
+            if n_seen == 0
+            else f"has {n_seen} seen patches but the light shines directly on none of them "
+            f"(lit fraction >= {opts.min_lit_fraction})"
+        )
+        raise InverseRadiosityError(
+            f"known polygon {patches.polygon_names[known_polygon]!r} {why}: no intensity can "
+            "be anchored; give the reflectance of a seen polygon the light shines on"
+        )
+    if opts.outer_iterations < 1:
+        raise InverseRadiosityError(f"outer_iterations must be >= 1, got {opts.outer_iterations}")
+
+
+def _first_fill(sc: InversionInputs, B_unseen: np.ndarray | None) -> np.ndarray:
+    """First fill of unseen patches: their polygon's mean measured radiosity, else the
+    scene's (or ``B_unseen`` where given)."""
+    B, seen, polygon = sc.B, sc.seen, sc.polygon
+    B_fill = B.copy()
+    for k in range(len(sc.names)):
+        u, s = (polygon == k) & ~seen, (polygon == k) & seen
+        B_fill[u] = B[s].mean(axis=0) if s.any() else B[seen].mean(axis=0)
+    if B_unseen is not None:
+        B_fill[~seen] = np.asarray(B_unseen, dtype=np.float64)[~seen]
+    return B_fill
+
+
+def _outer_pass(sc: InversionInputs, B_fill: np.ndarray, opts: InverseOptions) -> _Pass:
+    """Steps 1-4 with the indirect irradiance of ``B_fill``, and the goniometric of the
+    intensity samples by EQ1 with the reflectances found."""
+    counter = ClampCounter()  # the clamps of the last pass are reported
+    B, polygon, geo = sc.B, sc.polygon, sc.geo
+    H = (sc.F @ B_fill) / sc.free[:, None]
+    rho_p, err, done, order, samples = propagate(sc, H, opts, counter)
+    rho_new, rough = rho_p.copy(), None
+    if opts.joint:
+        rho_j, err_j, rough = refine_jointly(sc, samples, H, rho_p, opts, counter)
+        refined = np.isfinite(err_j).all(axis=1)
+        rho_new[refined], err[refined] = rho_j[refined], err_j[refined]
+    # Polygons seen but not lit directly: rho = B / H
+    for k in np.flatnonzero(sc.seen_poly & ~done):
+        sk = np.flatnonzero(sc.seen & (polygon == k) & (H.min(axis=1) > 0))
+        if sk.size:
+            zero = np.zeros(sk.size)
+            rho_k = eq2_reflectance(
+                B[sk], zero[:, None], zero, H[sk], opts.max_reflectance, counter
+            )
+            rho_new[k], err[k] = robust_mean(rho_k)
+    recovered = sc.seen_poly & (rho_new.max(axis=1) > 0)
+    prior = _unseen_prior(opts, sc.rho_known, rho_new[recovered], sc.area[recovered])
+    rho_new[~recovered] = prior
+    # Intensity samples by EQ1 with the current reflectances; the goniometric from them
+    I_s = eq1_intensity(B[samples], rho_new[polygon[samples]], H[samples], geo.G[samples])
+    gonio, luminaire_from_world = fit_goniometric(
+        geo.direction[samples], I_s, opts.extrapolation_taper_deg
+    )
+    return _Pass(
+        H, rho_p, rho_new, err, done, order, samples, prior, I_s, gonio, luminaire_from_world,
+        counter, rough,
+    )  # fmt: skip
+
+
+def _errors(sc: InversionInputs, p: _Pass, B_fill, F_row_stderr, opts: InverseOptions):
+    """Errors of H (pixel noise, F's row error, the fill) and of the samples, and every
+    polygon's median direct share ``I G / (I G + H)``: (H_err (P, 3), I_err (S, 3), share (K,))."""
+    Ff, B_err, H, samples, geo, polygon = sc.F, sc.B_err, p.H, p.samples, sc.geo, sc.polygon
+    seen = sc.seen
+    row_err = np.zeros(len(polygon)) if F_row_stderr is None else np.asarray(F_row_stderr, float)
+    H_err = np.sqrt(
+        (Ff**2) @ (B_err**2)
+        + (opts.fill_uncertainty * (Ff[:, ~seen] @ B_fill[~seen])) ** 2
+        + (row_err[:, None] * H) ** 2
+    )
+    I_err = np.sqrt((B_err[samples] / p.rho[polygon[samples]]) ** 2 + H_err[samples] ** 2)
+    I_err /= geo.G[samples, None]
+    direct = p.I_s * geo.G[samples, None]
+    frac = (direct / np.maximum(direct + H[samples], 1e-30)).mean(axis=1)
+    share = np.zeros(len(sc.names))
+    for k in np.unique(polygon[samples]):
+        share[k] = float(np.median(frac[polygon[samples] == k]))
+    return H_err, I_err, share
+
+
+def _statuses(sc: InversionInputs, p: _Pass, share: np.ndarray, opts: InverseOptions):
+    """Status and flags of every polygon: (status, {name: reason}, rho_stderr (K, 3))."""
+    names, err = sc.names, p.err
+    status, uncertain = [], {}
+    for k in range(len(names)):
+        if k == sc.known:
+            status.append("known")
+        elif p.done[k]:
+            status.append("direct")
+        elif sc.seen_poly[k]:
+            status.append("indirect")
+            uncertain[names[k]] = "not lit directly: reflectance from indirect light alone"
+        else:
+            status.append("unseen")
+            uncertain[names[k]] = (
+                f"seen in no view: reflectance assumed {np.round(p.prior, 3).tolist()} "
+                f"(unseen_reflectance={opts.unseen_reflectance!r}) for the indirect light"
+            )
+            err[k] = np.inf
+        if status[-1] in ("known", "direct") and share[k] < opts.min_direct_share:
+            uncertain[names[k]] = (
+                f"barely lit directly (direct share {share[k]:.3f} of its irradiance): "
+                "its intensities and reflectance are uncertain"
+            )
+    err[sc.known] = 0.0
+    return tuple(status), uncertain, err
+
+
+def _inputs(
+    patches: Patches,
+    measured: tuple,
+    geo: LightGeometry,
+    known_polygon: int,
+    known_rho,
+    free: np.ndarray | None,
+    opts: InverseOptions,
+) -> InversionInputs:
+    """The checked inputs of :func:`reconstruct`; ``measured`` is (B, B_stderr, seen, F)."""
+    B, B_stderr, seen, F = measured
+    B, B_err, seen, rho_known = _check_inputs(patches, B, B_stderr, seen, F, known_rho)
+    lit = seen & (geo.lit_fraction >= opts.min_lit_fraction) & (geo.G > MIN_G)
+    full = lit & (geo.lit_fraction >= opts.full_lit_fraction)
+    _check_anchor(patches, seen, lit, known_polygon, opts)
+    names, P = patches.polygon_names, len(patches)
+    polygon = np.asarray(patches.polygon)
+    return InversionInputs(
+        polygon=polygon,
+        names=names,
+        area=np.bincount(polygon, weights=patches.areas, minlength=len(names)),
+        seen_poly=np.bincount(polygon[seen], minlength=len(names)) > 0,
+        B=B,
+        B_err=B_err,
+        seen=seen,
+        F=np.asarray(F, dtype=np.float64),
+        free=np.ones(P) if free is None else np.clip(np.asarray(free, np.float64), FREE_FLOOR, 1.0),
+        geo=geo,
+        lit=lit,
+        full=full,
+        known=known_polygon,
+        rho_known=rho_known,
+    )
 
 
 def reconstruct(
@@ -196,154 +377,36 @@ def reconstruct(
         patch the light shines on (nothing anchors the intensities).
     """
     opts = options or InverseOptions()
-    names = patches.polygon_names
-    K, P = len(names), len(patches)
-    polygon = np.asarray(patches.polygon)
-    B = np.asarray(B, dtype=np.float64)
-    B_err = np.asarray(B_stderr, dtype=np.float64)
-    seen = np.asarray(seen, bool)
-    rho_known = np.asarray(known_rho, dtype=np.float64).reshape(3)
-    if B.shape != (P, 3) or B_err.shape != (P, 3) or seen.shape != (P,) or F.shape != (P, P):
-        raise InverseRadiosityError(
-            f"shapes disagree with {P} patches: B {B.shape}, B_stderr {B_err.shape}, "
-            f"seen {seen.shape}, F {F.shape}"
-        )
-    if not (rho_known.min() > 0 and rho_known.max() < 1):
-        raise InverseRadiosityError(f"known reflectance {rho_known} must lie in (0, 1)")
-    if not (np.isfinite(B).all() and np.isfinite(B_err).all()):
-        raise InverseRadiosityError("measured radiosities B or B_stderr are not finite")
-    lit = seen & (geo.lit_fraction >= opts.min_lit_fraction) & (geo.G > MIN_G)
-    full = lit & (geo.lit_fraction >= opts.full_lit_fraction)
-    if not (lit & (polygon == known_polygon)).any():
-        n_seen = int((seen & (polygon == known_polygon)).sum())
-        why = (
-            "is seen in no view"
-            if n_seen == 0
-            else f"has {n_seen} seen patches but the light shines directly on none of them "
-            f"(lit fraction >= {opts.min_lit_fraction})"
-        )
-        raise InverseRadiosityError(
-            f"known polygon {names[known_polygon]!r} {why}: no intensity can be anchored; "
-            "give the reflectance of a seen polygon the light shines on"
-        )
-    if opts.outer_iterations < 1:
-        raise InverseRadiosityError(f"outer_iterations must be >= 1, got {opts.outer_iterations}")
-    area = np.bincount(polygon, weights=patches.areas, minlength=K)
-    seen_poly = np.bincount(polygon[seen], minlength=K) > 0
-    Ff = np.asarray(F, dtype=np.float64)
-
-    # First fill of unseen patches: their polygon's mean measured radiosity, else the scene's
-    B_fill = B.copy()
-    for k in range(K):
-        u, s = (polygon == k) & ~seen, (polygon == k) & seen
-        B_fill[u] = B[s].mean(axis=0) if s.any() else B[seen].mean(axis=0)
-    if B_unseen is not None:
-        B_fill[~seen] = np.asarray(B_unseen, dtype=np.float64)[~seen]
-    rho = np.zeros((K, 3))
+    sc = _inputs(patches, (B, B_stderr, seen, F), geo, known_polygon, known_rho, free, opts)
+    names, polygon, seen, B = sc.names, sc.polygon, sc.seen, sc.B
+    B_fill = _first_fill(sc, B_unseen)
+    rho = np.zeros((len(names), 3))
     rho_change, it, rough = np.inf, 0, 0.0
-    free_f = np.ones(P) if free is None else np.clip(np.asarray(free, np.float64), 0.05, 1.0)
     for it in range(1, opts.outer_iterations + 1):
-        counter = ClampCounter()  # the clamps of the last pass are reported
-        H = (Ff @ B_fill) / free_f[:, None]
-        rho_p, err, done, order, samples = propagate(
-            lit, full, B, H, geo, polygon, known_polygon, rho_known, opts, counter
-        )
-        rho_new = rho_p.copy()
-        if opts.joint:
-            rho_j, err_j, rough = refine_jointly(
-                samples, B, B_err, H, geo, polygon, known_polygon, rho_p, opts, counter
-            )
-            refined = np.isfinite(err_j).all(axis=1)
-            rho_new[refined], err[refined] = rho_j[refined], err_j[refined]
-        # Polygons seen but not lit directly: rho = B / H
-        for k in np.flatnonzero(seen_poly & ~done):
-            sk = np.flatnonzero(seen & (polygon == k) & (H.min(axis=1) > 0))
-            if sk.size:
-                zero = np.zeros(sk.size)
-                rho_k = eq2_reflectance(
-                    B[sk], zero[:, None], zero, H[sk], opts.max_reflectance, counter
-                )
-                rho_new[k], err[k] = robust_mean(rho_k)
-        recovered = seen_poly & (rho_new.max(axis=1) > 0)
-        prior = _unseen_prior(opts, rho_known, rho_new[recovered], area[recovered])
-        rho_new[~recovered] = prior
-        rho_change = float(np.max(np.abs(rho_new - rho) / np.maximum(rho_new, 1e-6)))
-        rho_prev, rho = rho, rho_new
-        # Intensity samples by EQ1 with the current reflectances; the goniometric from them
-        I_s = eq1_intensity(B[samples], rho[polygon[samples]], H[samples], geo.G[samples])
-        gonio, frame = fit_goniometric(geo.direction[samples], I_s, opts.extrapolation_taper_deg)
+        p = _outer_pass(sc, B_fill, opts)
+        rough = rough if p.rough is None else p.rough
+        change = np.abs(p.rho - rho) / np.maximum(p.rho, 1e-6)
+        rho_change, rho = float(np.max(change)), p.rho
         logger.info(
             "outer pass %d: max relative reflectance change %.2e (polygon %r)",
             it,
             rho_change,
-            names[
-                int(np.argmax(np.max(np.abs(rho_new - rho_prev) / np.maximum(rho_new, 1e-6), 1)))
-            ],
+            names[int(np.argmax(np.max(change, 1)))],
         )
         if it == opts.outer_iterations or seen.all():
             break
         # Forward-fill the unseen patches with the current light and reflectances
-        E = gonio.intensity_world(geo.direction, frame) * geo.G[:, None]
-        B_fill = _forward_fill(Ff, B, seen, polygon, rho, E)
-
-    # Errors of H (pixel noise, F's row error, the fill) and of the samples
-    row_err = np.zeros(P) if F_row_stderr is None else np.asarray(F_row_stderr, np.float64)
-    H_err = np.sqrt(
-        (Ff**2) @ (B_err**2)
-        + (opts.fill_uncertainty * (Ff[:, ~seen] @ B_fill[~seen])) ** 2
-        + (row_err[:, None] * H) ** 2
-    )
-    I_err = np.sqrt((B_err[samples] / rho[polygon[samples]]) ** 2 + H_err[samples] ** 2)
-    I_err /= geo.G[samples, None]
-    direct = I_s * geo.G[samples, None]
-    frac = (direct / np.maximum(direct + H[samples], 1e-30)).mean(axis=1)
-    share = np.zeros(K)
-    for k in np.unique(polygon[samples]):
-        share[k] = float(np.median(frac[polygon[samples] == k]))
-
-    # Status and flags of every polygon
-    status, uncertain = [], {}
-    for k in range(K):
-        if k == known_polygon:
-            status.append("known")
-        elif done[k]:
-            status.append("direct")
-        elif seen_poly[k]:
-            status.append("indirect")
-            uncertain[names[k]] = "not lit directly: reflectance from indirect light alone"
-        else:
-            status.append("unseen")
-            uncertain[names[k]] = (
-                f"seen in no view: reflectance assumed {np.round(prior, 3).tolist()} "
-                f"(unseen_reflectance={opts.unseen_reflectance!r}) for the indirect light"
-            )
-            err[k] = np.inf
-        if status[-1] in ("known", "direct") and share[k] < opts.min_direct_share:
-            uncertain[names[k]] = (
-                f"barely lit directly (direct share {share[k]:.3f} of its irradiance): "
-                "its intensities and reflectance are uncertain"
-            )
-    err[known_polygon] = 0.0
+        E = p.goniometric.intensity_world(geo.direction, p.luminaire_from_world)
+        B_fill = _forward_fill(sc.F, B, seen, polygon, rho, E * geo.G[:, None])
+    H_err, I_err, share = _errors(sc, p, B_fill, F_row_stderr, opts)
+    status, uncertain, err = _statuses(sc, p, share, opts)
     return Reconstruction(
-        rho=rho,
-        rho_stderr=err,
-        status=tuple(status),
-        uncertain=uncertain,
-        sample_patch=samples,
-        sample_direction=geo.direction[samples],
-        sample_intensity=I_s,
-        sample_stderr=I_err,
-        goniometric=gonio,
-        luminaire_from_world=frame,
-        B_filled=B_fill,
-        H=H,
-        H_stderr=H_err,
-        order=tuple(names[k] for k in order),
-        propagation_rho=rho_p,
-        direct_share=share,
-        clamped=dict(counter),
-        roughness=rough,
-        iterations=it,
-        rho_change=rho_change,
-        unseen_rho=prior,
-    )
+        rho=rho, rho_stderr=err, status=status, uncertain=uncertain,
+        sample_patch=p.samples, sample_direction=geo.direction[p.samples],
+        sample_intensity=p.I_s, sample_stderr=I_err,
+        goniometric=p.goniometric, luminaire_from_world=p.luminaire_from_world,
+        B_filled=B_fill, H=p.H, H_stderr=H_err,
+        order=tuple(names[k] for k in p.order), propagation_rho=p.rho_p, direct_share=share,
+        clamped=dict(p.counter), roughness=rough, iterations=it, rho_change=rho_change,
+        unseen_rho=p.prior,
+    )  # fmt: skip

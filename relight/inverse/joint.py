@@ -16,7 +16,13 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from relight.inverse.definitions import MAD_TO_SIGMA
+from relight.core.sampling import tangent_frames
+from relight.inverse.definitions import (
+    MAD_TO_SIGMA,
+    ClampCounter,
+    InverseOptions,
+    InversionInputs,
+)
 
 REL_NOISE_FLOOR = 0.005
 """Relative error floor of a measured radiosity in the joint fit's weights (model error)."""
@@ -33,10 +39,7 @@ def _local_linear_weights(d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray
     chord, idx = chord[:, 1:], idx[:, 1:]
     h = max(float(np.median(chord)), 1e-9)
     omega = np.exp(-((chord / h) ** 2))
-    helper = np.where(np.abs(d[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = np.cross(d, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(d, e1)
+    e1, e2 = tangent_frames(d)
     rel = d[idx] - d[:, None, :]
     X = np.stack(
         [
@@ -55,9 +58,20 @@ def _local_linear_weights(d: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray
     return idx, w
 
 
-def refine_jointly(samples, B, B_err, H, geo, polygon, known, rho0, opts, counter):
-    """Step 3 (module docstring), per channel. Returns rho (K, 3), rho_stderr (K, 3) (inf for
-    polygons without samples, which keep ``rho0``) and the relative RMS roughness."""
+def refine_jointly(
+    inputs: InversionInputs,
+    samples: np.ndarray,
+    H: np.ndarray,
+    rho0: np.ndarray,
+    opts: InverseOptions,
+    counter: ClampCounter,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Step 3 (module docstring), per channel, on the intensity samples of patches
+    ``samples`` with the indirect irradiance H (P, 3), from the reflectances ``rho0`` (K, 3).
+    Returns rho (K, 3), rho_stderr (K, 3) (inf for polygons without samples, which keep
+    ``rho0``) and the relative RMS roughness."""
+    B, B_err, geo = inputs.B, inputs.B_err, inputs.geo
+    polygon, known = inputs.polygon, inputs.known
     rho, err = rho0.copy(), np.full_like(rho0, np.inf)
     cols = [int(k) for k in np.unique(polygon[samples]) if k != known]
     if not cols or len(samples) < 4:

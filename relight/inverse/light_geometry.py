@@ -10,24 +10,27 @@ the inversion then works on the arrays they return.
 
 from __future__ import annotations
 
-import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from relight.core.artifacts.patches import Patches
+from relight.core.sampling import cosine_directions_about, stratified_triangle_points
 from relight.inverse.definitions import MIN_G, InverseRadiosityError, LightGeometry
-from relight.transport.form_factor_sampling import stratified_triangle_points
-from relight.transport.patch_split import Patches
+
+if TYPE_CHECKING:
+    from relight.transport.raycast import RayCaster
 
 
 def light_geometry(
     patches: Patches,
-    caster,
-    light_position: np.ndarray,
+    caster: RayCaster,
+    light_in_world: np.ndarray,
     point_offsets: np.ndarray,
     points: np.ndarray,
     *,
     rng: np.random.Generator,
-    extent: np.ndarray | None = None,
+    extent_m: np.ndarray | None = None,
     fill_strata: int = 4,
     min_points: int = 4,
     ray_offset_m: float = 1e-4,
@@ -37,14 +40,14 @@ def light_geometry(
     Parameters
     ----------
     patches : the patches; ``caster`` a RayCaster over the scene (any triangulation of it)
-    light_position : (3,) world metres
+    light_in_world : (3,) the light's position, world metres
     point_offsets, points : CSR footprints per patch (``PatchRadiosity.point_offsets/points``);
         patches with fewer than ``min_points`` use ``fill_strata``^2 stratified points instead
     rng : random generator of the fill points and the light-box jitter
-    extent : (3,) metres, the light's axis-aligned box; each point's shadow ray goes to one
+    extent_m : (3,) metres, the light's axis-aligned box; each point's shadow ray goes to one
         uniform point of it (None or zeros: the centre)
     """
-    x_L = np.asarray(light_position, dtype=np.float64).reshape(3)
+    x_L = np.asarray(light_in_world, dtype=np.float64).reshape(3)
     if not np.isfinite(x_L).all():
         raise InverseRadiosityError(f"light position {x_L} is not finite")
     p = len(patches)
@@ -62,8 +65,8 @@ def light_geometry(
     n = patches.normals[owner]
     # Trace one shadow ray per point to a jittered point of the light's box
     target = np.broadcast_to(x_L, pts.shape).copy()
-    if extent is not None and np.any(np.asarray(extent) > 0):
-        target += (rng.random(pts.shape) - 0.5) * np.asarray(extent, dtype=np.float64)
+    if extent_m is not None and np.any(np.asarray(extent_m) > 0):
+        target += (rng.random(pts.shape) - 0.5) * np.asarray(extent_m, dtype=np.float64)
     to_light = target - pts
     r = np.maximum(np.linalg.norm(to_light, axis=1), 1e-9)
     cos = np.einsum("ij,ij->i", to_light, n) / r
@@ -96,7 +99,7 @@ def light_geometry(
 
 def free_fraction(
     patches: Patches,
-    caster,
+    caster: RayCaster,
     *,
     rng: np.random.Generator,
     strata: int = 3,
@@ -114,15 +117,8 @@ def free_fraction(
     x = stratified_triangle_points(patches.vertices[patches.triangles], strata, rng)
     n = np.repeat(patches.normals, m * rays, axis=0)
     x = np.repeat(x.reshape(-1, 3), rays, axis=0)
-    # Cosine-weighted directions about each normal
-    u1, u2 = rng.random(len(x)), rng.random(len(x))
-    helper = np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    t1 = np.cross(n, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(n, t1)
-    r, phi = np.sqrt(u1), 2 * math.pi * u2
-    d = (r * np.cos(phi))[:, None] * t1 + (r * np.sin(phi))[:, None] * t2
-    d += np.sqrt(np.maximum(1 - u1, 0))[:, None] * n
+    # Cosine-weighted directions about each normal (one stratum)
+    d = cosine_directions_about(n, np.zeros(len(x), np.int64), 1, rng)
     hits = caster.intersect(x + ray_offset_m * n, d)
     back = hits.hit.copy()
     nh = caster.face_normals[np.maximum(hits.prim_id, 0)]

@@ -35,22 +35,25 @@ mean radiance came from.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from relight.core.artifacts.arrays import load_array, read_header, save_arrays, write_header
+from relight.core.artifacts.patches import Patches
 from relight.core.cameras import ViewCamera
-from relight.transport.patch_split import Patches
 from relight.transport.raycast import RayCaster
 
 logger = logging.getLogger(__name__)
 
 FORMAT = "relight-patch-radiosity/1"
+"""The format tag of ``patch_radiosity.json``."""
+
 ARRAYS = (
     "B",
     "L_mean",
@@ -64,6 +67,7 @@ ARRAYS = (
     "point_offsets",
     "points",
 )
+"""The arrays of :class:`PatchRadiosity`, one ``.npy`` file each."""
 
 
 class PatchRadiosityError(ValueError):
@@ -77,7 +81,7 @@ class ViewImage:
     Attributes
     ----------
     name : view name
-    camera : the view's :class:`~stages.cameras.ViewCamera`
+    camera : the view's :class:`~relight.core.cameras.ViewCamera`
     radiance : float32 (H, W, 3), linear HDR radiance in photo units, H x W = the camera's
     """
 
@@ -121,7 +125,7 @@ class PatchRadiosity:
     point_offsets: np.ndarray
     points: np.ndarray
     view_names: tuple[str, ...]
-    figures: dict
+    figures: dict[str, Any]
 
     def __len__(self) -> int:
         return int(self.B.shape[0])
@@ -129,6 +133,67 @@ class PatchRadiosity:
     def points_of(self, patch: int) -> np.ndarray:
         """float64 (k, 3): the kept pixel footprints of one patch (k may be 0)."""
         return self.points[self.point_offsets[patch] : self.point_offsets[patch + 1]]
+
+
+@dataclass(frozen=True)
+class _PixelRules:
+    """Which pixels count for a patch (see the module table).
+
+    Attributes
+    ----------
+    min_pixels : kept pixels a view needs for a patch to count (>= 1)
+    edge_margin_px : pixels this close (Chebyshev) to another polygon are dropped (>= 0)
+    min_view_cos : smallest |cos| between view ray and patch normal kept, in [0, 1)
+    max_points : pixel footprints kept per patch for the inverse stage (>= 1)
+    """
+
+    min_pixels: int = 4
+    edge_margin_px: int = 1
+    min_view_cos: float = 0.05
+    max_points: int = 64
+
+    def __post_init__(self) -> None:
+        if (
+            self.min_pixels < 1
+            or self.edge_margin_px < 0
+            or self.max_points < 1
+            or not 0 <= self.min_view_cos < 1
+        ):
+            raise PatchRadiosityError(
+                f"bad parameters: min_pixels={self.min_pixels} (>= 1), "
+                f"edge_margin_px={self.edge_margin_px} (>= 0), max_points={self.max_points} "
+                f"(>= 1), min_view_cos={self.min_view_cos} (in [0, 1))"
+            )
+
+
+@dataclass(frozen=True)
+class _ViewPixels:
+    """The pixels of one view that count, each with the patch it sees.
+
+    Attributes
+    ----------
+    patch : int64 (K,), patch index of each kept pixel (row-major pixel order)
+    radiance : float64 (K, 3), the kept pixels' radiance
+    points : float64 (K, 3), world metres: where each kept pixel's primary ray hits
+    """
+
+    patch: np.ndarray
+    radiance: np.ndarray
+    points: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Pooled:
+    """Per-patch statistics pooled over the views that count (see :class:`PatchRadiosity`)."""
+
+    n: np.ndarray
+    seen: np.ndarray
+    L_mean: np.ndarray
+    L_spread: np.ndarray
+    L_stderr: np.ndarray
+    view_L: np.ndarray
+    view_count: np.ndarray
+    view_spread: np.ndarray
 
 
 def _same_polygon_within(poly_img: np.ndarray, margin: int) -> np.ndarray:
@@ -159,6 +224,150 @@ def _spread_indices(counts: np.ndarray, max_points: int) -> np.ndarray:
     return starts[patch] + np.floor((rank + 0.5) * step[patch]).astype(np.int64)
 
 
+def _checked_radiance(view: ViewImage) -> np.ndarray:
+    """The view's radiance array, after checking its shape against the camera and its values.
+
+    Raises
+    ------
+    PatchRadiosityError
+        A size that is not the camera's, or NaN, inf or negative radiance (the first such
+        pixel is named by its centre ``u, v``).
+    """
+    cam, img = view.camera, np.asarray(view.radiance)
+    if img.shape != (cam.height, cam.width, 3):
+        raise PatchRadiosityError(
+            f"view {view.name!r}: image is {img.shape[:2][::-1]} (W, H) x {img.shape[2:]} "
+            f"channels, its camera is {cam.width} x {cam.height} with 3 channels"
+        )
+    bad = ~np.isfinite(img) | (img < 0)
+    if bad.any():
+        y, x = np.argwhere(bad.any(axis=2))[0]
+        raise PatchRadiosityError(
+            f"view {view.name!r}: {int(bad.any(axis=2).sum())} pixels with NaN, inf or "
+            f"negative radiance (first at u={x + 0.5}, v={y + 0.5})"
+        )
+    return img
+
+
+def _view_pixels(
+    view: ViewImage,
+    patches: Patches,
+    caster: RayCaster,
+    rules: _PixelRules,
+    figures: dict[str, Any],
+) -> _ViewPixels:
+    """Cast every pixel's primary ray (the triangle hit is the patch seen) and keep the pixels
+    that face the camera, are not grazing and lie inside their polygon; the dropped ones are
+    counted into ``figures`` by reason."""
+    cam = view.camera
+    img = _checked_radiance(view)
+    normals = np.asarray(patches.normals, dtype=np.float64)
+    polygon = np.asarray(patches.polygon)
+    origins, dirs = cam.pixel_rays(cam.pixel_centers())
+    hits = caster.intersect(origins, dirs)
+    pid = hits.prim_id
+    hit = pid >= 0
+    figures["pixels"] += int(pid.size)
+    figures["missed"] += int((~hit).sum())
+    cos = np.zeros(pid.size)
+    cos[hit] = np.einsum("ij,ij->i", dirs[hit], normals[pid[hit]])
+    back = hit & (cos > 0)
+    grazing = hit & ~back & (np.abs(cos) < rules.min_view_cos)
+    poly_img = np.where(hit, polygon[np.maximum(pid, 0)], -1).reshape(cam.height, cam.width)
+    interior = _same_polygon_within(poly_img, rules.edge_margin_px).ravel()
+    keep = hit & ~back & ~grazing & interior
+    figures["back_facing"] += int(back.sum())
+    figures["grazing"] += int(grazing.sum())
+    figures["near_edge"] += int((hit & ~back & ~grazing & ~interior).sum())
+    if back.any():
+        names = sorted({patches.polygon_names[k] for k in np.unique(polygon[pid[back]])})
+        logger.warning(
+            "view %r: %d pixels see the back of polygons %s (flipped normals?); not used",
+            view.name,
+            int(back.sum()),
+            names,
+        )
+    return _ViewPixels(
+        patch=pid[keep],
+        radiance=img.reshape(-1, 3)[keep].astype(np.float64),
+        points=hits.points(origins, dirs)[keep],
+    )
+
+
+def _pool_views(
+    count_v: np.ndarray, sum_v: np.ndarray, sq_v: np.ndarray, min_pixels: int
+) -> _Pooled:
+    """Pool the per-view pixel counts, sums and sums of squares (V, P[, 3]) over the views
+    that keep at least ``min_pixels`` pixels of a patch (``sum_v``, ``sq_v`` are zeroed in
+    place where a view does not count)."""
+    counts_ok = count_v >= min_pixels  # (V, P)
+    count_v = np.where(counts_ok, count_v, 0)
+    sum_v *= counts_ok[..., None]
+    sq_v *= counts_ok[..., None]
+    n = count_v.sum(axis=0)
+    safe_n = np.maximum(n, 1)[:, None]
+    L_mean = sum_v.sum(axis=0) / safe_n
+    var = (
+        np.maximum(sq_v.sum(axis=0) / safe_n - L_mean**2, 0.0) * (n / np.maximum(n - 1, 1))[:, None]
+    )
+    L_spread = np.sqrt(var)
+    view_L = sum_v / np.maximum(count_v, 1)[..., None]
+    view_count = counts_ok.sum(axis=0)
+    view_spread = np.zeros((count_v.shape[1], 3))
+    multi = view_count > 1
+    if multi.any():
+        w = counts_ok[:, multi, None]
+        mean = (view_L[:, multi] * w).sum(axis=0) / view_count[multi, None]
+        dev = ((view_L[:, multi] - mean) ** 2 * w).sum(axis=0) / (view_count[multi, None] - 1)
+        view_spread[multi] = np.sqrt(dev)
+    return _Pooled(
+        n=n,
+        seen=n > 0,
+        L_mean=L_mean,
+        L_spread=L_spread,
+        L_stderr=L_spread / np.sqrt(safe_n),
+        view_L=view_L,
+        view_count=view_count,
+        view_spread=view_spread,
+    )
+
+
+def _footprints(
+    kept: Sequence[_ViewPixels], uses: Sequence[np.ndarray], p: int, max_points: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """CSR offsets (P + 1,) and float64 points (N, 3): up to ``max_points`` footprints per
+    patch, evenly spread over its pixels (``uses[v]`` marks view v's pixels that count)."""
+    all_patch = np.concatenate([k.patch[use] for k, use in zip(kept, uses, strict=True)])
+    all_point = np.concatenate([k.points[use] for k, use in zip(kept, uses, strict=True)])
+    order = np.argsort(all_patch, kind="stable")
+    counts = np.bincount(all_patch, minlength=p)
+    chosen = order[_spread_indices(counts, max_points)]
+    keep_counts = np.minimum(counts, max_points)
+    offsets = np.concatenate([[0], np.cumsum(keep_counts)]).astype(np.int64)
+    return offsets, all_point[chosen].astype(np.float64)
+
+
+def _summary(figures: dict[str, Any], patches: Patches, pooled: _Pooled) -> None:
+    """Add the totals, seen and unseen patches and polygons to ``figures``."""
+    polygon = np.asarray(patches.polygon)
+    names = patches.polygon_names
+    n, seen = pooled.n, pooled.seen
+    figures.update(
+        kept=int(n.sum()),
+        patches=len(patches),
+        seen_patches=int(seen.sum()),
+        unseen_patches=int((~seen).sum()),
+        seen_polygons=sorted({names[k] for k in np.unique(polygon[seen])}),
+        unseen_polygons=sorted(set(names) - {names[k] for k in polygon[seen]}),
+        median_pixels_per_seen_patch=float(np.median(n[seen])) if seen.any() else 0.0,
+        max_relative_stderr=float(
+            (pooled.L_stderr[seen] / np.maximum(pooled.L_mean[seen], 1e-30)).max()
+            if seen.any()
+            else 0.0
+        ),
+    )
+
+
 def measure_patch_radiosity(
     patches: Patches,
     views: Sequence[ViewImage],
@@ -171,30 +380,16 @@ def measure_patch_radiosity(
 ) -> PatchRadiosity:
     """Mean HDR radiance of every patch over the pixels that see it, in every view.
 
-    Parameters
-    ----------
-    patches : the scene's patches (one triangle each)
-    views : the photographs with their cameras; each radiance (H, W, 3) must match its camera
-    caster : a :class:`RayCaster` over ``patches.vertices, patches.triangles`` (built if None)
-    min_pixels, edge_margin_px, min_view_cos, max_points : see the module table
+    ``patches``: one triangle each; ``views``: the photographs, each radiance (H, W, 3) its
+    camera's size; ``caster``: a :class:`RayCaster` over ``patches.vertices,
+    patches.triangles`` (built if None); the other parameters: see the module table.
 
-    Returns
-    -------
-    PatchRadiosity
-
-    Raises
-    ------
-    PatchRadiosityError
-        No views, an image whose size is not its camera's, non-finite or negative radiance,
-        a caster over other triangles, bad parameters.
+    Raises :class:`PatchRadiosityError` for no views, an image whose size is not its
+    camera's, non-finite or negative radiance, a caster over other triangles, bad parameters.
     """
     if not views:
         raise PatchRadiosityError("no views: patch radiosities need at least one photograph")
-    if min_pixels < 1 or edge_margin_px < 0 or max_points < 1 or not 0 <= min_view_cos < 1:
-        raise PatchRadiosityError(
-            f"bad parameters: min_pixels={min_pixels} (>= 1), edge_margin_px={edge_margin_px} "
-            f"(>= 0), max_points={max_points} (>= 1), min_view_cos={min_view_cos} (in [0, 1))"
-        )
+    rules = _PixelRules(min_pixels, edge_margin_px, min_view_cos, max_points)
     p = len(patches)
     if caster is None:
         caster = RayCaster(patches.vertices, patches.triangles)
@@ -203,141 +398,47 @@ def measure_patch_radiosity(
             f"caster has {len(caster.faces)} triangles, the patches {p}: build it over "
             "patches.vertices, patches.triangles (prim_id must be the patch index)"
         )
-    normals = np.asarray(patches.normals, dtype=np.float64)
-    polygon = np.asarray(patches.polygon)
-
-    n_views = len(views)
-    count_v = np.zeros((n_views, p), np.int64)
-    sum_v = np.zeros((n_views, p, 3))
-    sq_v = np.zeros((n_views, p, 3))
-    kept_patch, kept_point = [], []
-    figures = {
-        "pixels": 0,
-        "missed": 0,
-        "back_facing": 0,
-        "grazing": 0,
-        "near_edge": 0,
-        "below_min_pixels": 0,
-    }
+    count_v = np.zeros((len(views), p), np.int64)
+    sum_v = np.zeros((len(views), p, 3))
+    sq_v = np.zeros((len(views), p, 3))
+    kept, uses = [], []
+    figures: dict[str, Any] = dict.fromkeys(
+        ("pixels", "missed", "back_facing", "grazing", "near_edge", "below_min_pixels"), 0
+    )
     for v, view in enumerate(views):
-        cam, img = view.camera, np.asarray(view.radiance)
-        if img.shape != (cam.height, cam.width, 3):
-            raise PatchRadiosityError(
-                f"view {view.name!r}: image is {img.shape[:2][::-1]} (W, H) x {img.shape[2:]} "
-                f"channels, its camera is {cam.width} x {cam.height} with 3 channels"
-            )
-        bad = ~np.isfinite(img) | (img < 0)
-        if bad.any():
-            y, x = np.argwhere(bad.any(axis=2))[0]
-            raise PatchRadiosityError(
-                f"view {view.name!r}: {int(bad.any(axis=2).sum())} pixels with NaN, inf or "
-                f"negative radiance (first at u={x + 0.5}, v={y + 0.5})"
-            )
-        # Cast every pixel's primary ray: the triangle hit is the patch seen
-        origins, dirs = cam.pixel_rays(cam.pixel_centers())
-        hits = caster.intersect(origins, dirs)
-        pid = hits.prim_id
-        hit = pid >= 0
-        figures["pixels"] += int(pid.size)
-        figures["missed"] += int((~hit).sum())
-        cos = np.zeros(pid.size)
-        cos[hit] = np.einsum("ij,ij->i", dirs[hit], normals[pid[hit]])
-        back = hit & (cos > 0)
-        grazing = hit & ~back & (np.abs(cos) < min_view_cos)
-        poly_img = np.where(hit, polygon[np.maximum(pid, 0)], -1).reshape(cam.height, cam.width)
-        interior = _same_polygon_within(poly_img, edge_margin_px).ravel()
-        keep = hit & ~back & ~grazing & interior
-        figures["back_facing"] += int(back.sum())
-        figures["grazing"] += int(grazing.sum())
-        figures["near_edge"] += int((hit & ~back & ~grazing & ~interior).sum())
-        if back.any():
-            names = sorted({patches.polygon_names[k] for k in np.unique(polygon[pid[back]])})
-            logger.warning(
-                "view %r: %d pixels see the back of polygons %s (flipped normals?); not used",
-                view.name,
-                int(back.sum()),
-                names,
-            )
-        # Accumulate the kept pixels' radiance per patch
-        idx = pid[keep]
-        rad = img.reshape(-1, 3)[keep].astype(np.float64)
-        count_v[v] = np.bincount(idx, minlength=p)
+        px = _view_pixels(view, patches, caster, rules, figures)
+        count_v[v] = np.bincount(px.patch, minlength=p)
         for c in range(3):
-            sum_v[v, :, c] = np.bincount(idx, weights=rad[:, c], minlength=p)
-            sq_v[v, :, c] = np.bincount(idx, weights=rad[:, c] ** 2, minlength=p)
-        counts_ok = count_v[v] >= min_pixels
-        use = counts_ok[idx]
+            sum_v[v, :, c] = np.bincount(px.patch, weights=px.radiance[:, c], minlength=p)
+            sq_v[v, :, c] = np.bincount(px.patch, weights=px.radiance[:, c] ** 2, minlength=p)
+        use = (count_v[v] >= min_pixels)[px.patch]
         figures["below_min_pixels"] += int((~use).sum())
-        kept_patch.append(idx[use])
-        kept_point.append(hits.points(origins, dirs)[keep][use])
-
-    # Pool the views that count for each patch
-    counts_ok = count_v >= min_pixels  # (V, P)
-    count_v = np.where(counts_ok, count_v, 0)
-    sum_v *= counts_ok[..., None]
-    sq_v *= counts_ok[..., None]
-    n = count_v.sum(axis=0)
-    seen = n > 0
-    safe_n = np.maximum(n, 1)[:, None]
-    L_mean = sum_v.sum(axis=0) / safe_n
-    var = (
-        np.maximum(sq_v.sum(axis=0) / safe_n - L_mean**2, 0.0) * (n / np.maximum(n - 1, 1))[:, None]
-    )
-    L_spread = np.sqrt(var)
-    L_stderr = L_spread / np.sqrt(safe_n)
-    view_L = sum_v / np.maximum(count_v, 1)[..., None]
-    view_count = counts_ok.sum(axis=0)
-    view_spread = np.zeros((p, 3))
-    multi = view_count > 1
-    if multi.any():
-        w = counts_ok[:, multi, None]
-        mean = (view_L[:, multi] * w).sum(axis=0) / view_count[multi, None]
-        dev = ((view_L[:, multi] - mean) ** 2 * w).sum(axis=0) / (view_count[multi, None] - 1)
-        view_spread[multi] = np.sqrt(dev)
-
-    # Keep up to max_points footprints per patch, evenly spread over its pixels
-    all_patch = np.concatenate(kept_patch)
-    all_point = np.concatenate(kept_point)
-    order = np.argsort(all_patch, kind="stable")
-    counts = np.bincount(all_patch, minlength=p)
-    chosen = order[_spread_indices(counts, max_points)]
-    keep_counts = np.minimum(counts, max_points)
-    offsets = np.concatenate([[0], np.cumsum(keep_counts)]).astype(np.int64)
-
-    figures.update(
-        kept=int(n.sum()),
-        patches=p,
-        seen_patches=int(seen.sum()),
-        unseen_patches=int((~seen).sum()),
-        seen_polygons=sorted({patches.polygon_names[k] for k in np.unique(polygon[seen])}),
-        unseen_polygons=sorted(
-            set(patches.polygon_names) - {patches.polygon_names[k] for k in polygon[seen]}
-        ),
-        median_pixels_per_seen_patch=float(np.median(n[seen])) if seen.any() else 0.0,
-        max_relative_stderr=float(
-            (L_stderr[seen] / np.maximum(L_mean[seen], 1e-30)).max() if seen.any() else 0.0
-        ),
-    )
+        kept.append(px)
+        uses.append(use)
+    pooled = _pool_views(count_v, sum_v, sq_v, min_pixels)
+    offsets, points = _footprints(kept, uses, p, max_points)
+    _summary(figures, patches, pooled)
     logger.info(
         "patch radiosity: %d of %d patches seen in %d views, %d of %d pixels kept",
         figures["seen_patches"],
         p,
-        n_views,
+        len(views),
         figures["kept"],
         figures["pixels"],
     )
+    seen = pooled.seen
     return PatchRadiosity(
-        B=math.pi * L_mean * seen[:, None],
-        L_mean=L_mean * seen[:, None],
-        L_spread=L_spread,
-        L_stderr=L_stderr,
-        pixel_count=n.astype(np.int64),
-        view_count=view_count.astype(np.int64),
-        view_L_mean=view_L.astype(np.float32),
-        view_spread=view_spread,
+        B=math.pi * pooled.L_mean * seen[:, None],
+        L_mean=pooled.L_mean * seen[:, None],
+        L_spread=pooled.L_spread,
+        L_stderr=pooled.L_stderr,
+        pixel_count=pooled.n.astype(np.int64),
+        view_count=pooled.view_count.astype(np.int64),
+        view_L_mean=pooled.view_L.astype(np.float32),
+        view_spread=pooled.view_spread,
         seen=seen,
         point_offsets=offsets,
-        points=all_point[chosen].astype(np.float64),
+        points=points,
         view_names=tuple(v.name for v in views),
         figures=figures,
     )
@@ -346,30 +447,27 @@ def measure_patch_radiosity(
 def save_patch_radiosity(r: PatchRadiosity, directory: Path) -> None:
     """Write ``r`` as one ``.npy`` per array plus ``patch_radiosity.json``."""
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    for name in ARRAYS:
-        np.save(directory / f"{name}.npy", np.ascontiguousarray(getattr(r, name)))
+    save_arrays(directory, {name: getattr(r, name) for name in ARRAYS})
     meta = {"format": FORMAT, "views": list(r.view_names), "figures": r.figures}
-    (directory / "patch_radiosity.json").write_text(json.dumps(meta, indent=1))
+    write_header(directory / "patch_radiosity.json", meta)
 
 
 def load_patch_radiosity(directory: Path) -> PatchRadiosity:
-    """Read what :func:`save_patch_radiosity` wrote."""
+    """Read what :func:`save_patch_radiosity` wrote.
+
+    Raises
+    ------
+    PatchRadiosityError
+        A missing or unreadable file, another format tag, or arrays that disagree on the
+        number of patches.
+    """
     directory = Path(directory)
     meta_path = directory / "patch_radiosity.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise PatchRadiosityError(f"{meta_path}: cannot read: {exc}") from exc
-    if meta.get("format") != FORMAT:
-        raise PatchRadiosityError(f"{meta_path}: format {meta.get('format')!r}, not {FORMAT!r}")
-    arrays = {}
-    for name in ARRAYS:
-        path = directory / f"{name}.npy"
-        try:
-            arrays[name] = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise PatchRadiosityError(f"{path}: cannot read: {exc}") from exc
+    meta = read_header(meta_path, FORMAT, PatchRadiosityError, "patch radiosity metadata")
+    arrays = {
+        name: load_array(directory / f"{name}.npy", PatchRadiosityError, "patch radiosity array")
+        for name in ARRAYS
+    }
     p = arrays["B"].shape[0]
     if arrays["point_offsets"].shape != (p + 1,) or arrays["seen"].shape != (p,):
         raise PatchRadiosityError(f"{directory}: arrays disagree on the number of patches {p}")

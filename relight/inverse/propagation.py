@@ -17,12 +17,24 @@ import math
 import numpy as np
 from scipy.spatial import cKDTree
 
-from relight.inverse.definitions import MAD_TO_SIGMA, MIN_G, ClampCounter
+from relight.inverse.definitions import (
+    MAD_TO_SIGMA,
+    MIN_G,
+    ClampCounter,
+    InverseOptions,
+    InversionInputs,
+)
 
 logger = logging.getLogger(__name__)
 
 
-def eq1_intensity(B, rho, H, G, counter: ClampCounter | None = None) -> np.ndarray:
+def eq1_intensity(
+    B: np.ndarray,
+    rho: np.ndarray,
+    H: np.ndarray,
+    G: np.ndarray,
+    counter: ClampCounter | None = None,
+) -> np.ndarray:
     """EQ1: ``I = (B/rho - H) / G`` per channel, (N, 3); negative numerators clamped to 0."""
     num = np.asarray(B) / np.asarray(rho) - np.asarray(H)
     if counter is not None:
@@ -30,7 +42,14 @@ def eq1_intensity(B, rho, H, G, counter: ClampCounter | None = None) -> np.ndarr
     return np.maximum(num, 0.0) / np.maximum(np.asarray(G), MIN_G)[..., None]
 
 
-def eq2_reflectance(B, I, G, H, max_rho: float, counter: ClampCounter | None = None) -> np.ndarray:
+def eq2_reflectance(
+    B: np.ndarray,
+    I: np.ndarray,
+    G: np.ndarray,
+    H: np.ndarray,
+    max_rho: float,
+    counter: ClampCounter | None = None,
+) -> np.ndarray:
     """EQ2: ``rho = B / (I G + H)`` per channel, (N, 3), clamped to [0, max_rho] (counted)."""
     den = np.asarray(I) * np.asarray(G)[..., None] + np.asarray(H)
     rho = np.divide(B, den, out=np.full(np.shape(B), float(max_rho)), where=den > 0)
@@ -61,12 +80,17 @@ def _spacing(d: np.ndarray) -> float:
     return float(np.median(2.0 * np.arcsin(np.clip(chord[:, 1] / 2.0, 0.0, 1.0))))
 
 
-def propagate(lit, full, B, H, geo, polygon, known, rho_known, opts, counter):
-    """Steps 1-2. ``lit``: patches the light sees; ``full``: fully lit ones (preferred).
+def propagate(
+    inputs: InversionInputs, H: np.ndarray, opts: InverseOptions, counter: ClampCounter
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int], np.ndarray]:
+    """Steps 1-2 with the indirect irradiance H (P, 3). Lit patches (``inputs.lit``) give the
+    samples, fully lit ones (``inputs.full``) preferred.
 
     Returns rho (K, 3), rho_stderr (K, 3), done (K,) bool, order (polygon indices) and the
     sample patches (int64).
     """
+    lit, full, B, geo = inputs.lit, inputs.full, inputs.B, inputs.geo
+    polygon, known, rho_known = inputs.polygon, inputs.known, inputs.rho_known
     K = int(polygon.max()) + 1
     rho, err, done = np.zeros((K, 3)), np.full((K, 3), np.inf), np.zeros(K, bool)
     rho[known], err[known], done[known] = rho_known, 0.0, True

@@ -192,7 +192,9 @@ def _plane_residuals(c: ImageShadowPlane, x: np.ndarray) -> np.ndarray:
     return np.einsum("ki,ki->k", line[:, 1], c.pixels - line[:, 0])
 
 
-def predicted_pixels(lines, planes, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+def predicted_pixels(
+    lines: list[ImageShadowLine], planes: list[ImageShadowPlane], x: np.ndarray
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """The pixels light x predicts: each shadow corner's (lines, 2), and each shadow-edge
     pixel moved perpendicularly onto the edge's image ([(k, 2)] per plane). The annotations
     without noise, when x is the true light."""
@@ -205,7 +207,9 @@ def predicted_pixels(lines, planes, x: np.ndarray) -> tuple[np.ndarray, list[np.
     return corners, onto
 
 
-def residuals_px(lines, planes, x: np.ndarray) -> np.ndarray:
+def residuals_px(
+    lines: list[ImageShadowLine], planes: list[ImageShadowPlane], x: np.ndarray
+) -> np.ndarray:
     """Every residual at light x, pixels: lines' (u, v) pairs, then planes' distances."""
     parts = [_line_residual(c, x) for c in lines] + [_plane_residuals(c, x) for c in planes]
     return np.concatenate(parts) if parts else np.zeros(0)

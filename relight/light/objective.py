@@ -13,10 +13,14 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
+from relight.core.cameras import ViewCamera
+from relight.light.pixels import Grouping, ShadowPixels
 from relight.light.visibility import RAY_EPS_M, cosine, lit_fraction, shading, visible
+from relight.transport.raycast import RayCaster
 
 PARAMS = 6
 """Coefficients of the per-group observation model (G·(1, u, v) and (1, u, v))."""
@@ -26,16 +30,42 @@ MIN_SIDE_PIXELS = 3
 """An edge group has at least this many predicted-lit and predicted-shadowed pixels."""
 
 
+@dataclass(frozen=True, eq=False)
+class SearchSpace:
+    """Where the objective looks for the light, and what casts its shadows.
+
+    caster : the scene geometry (Embree); x0, A : the prior's mean (3,) metres and its
+        square root (3, 3) (C0 = A Aᵀ); anchor : (3,) metres, candidate lights stay in its
+        free space; cams : the views' cameras; vertices : (V, 3) the mesh's distinct
+        vertices, where shadow corners come from
+    """
+
+    caster: RayCaster
+    x0: np.ndarray
+    A: np.ndarray
+    anchor: np.ndarray
+    cams: list[ViewCamera]
+    vertices: np.ndarray
+
+
 class ShadowObjective:
     """χ²(x) per group; ``fine``: lit fractions of the pixel squares (and the light box's
     samples ``offsets``), else binary visibility of the pixel centres from the point x.
     ``__call__`` is χ²/s0² of the active groups + the prior."""
 
-    def __init__(self, pix, grouping, fine, offsets, caster, x0, A, anchor, cams, vertices):
+    def __init__(
+        self,
+        pix: ShadowPixels,
+        grouping: Grouping,
+        fine: bool,
+        offsets: np.ndarray,
+        space: SearchSpace,
+    ) -> None:
+        caster, x0, A, anchor = space.caster, space.x0, space.A, space.anchor
         self.gr, self.fine, self.caster, self.x0, self.A = grouping, fine, caster, x0, A
-        self.cams, self.vertices = cams, vertices  # where shadow corners can come from
-        self.width = max(c.width for c in cams)
-        self.raster = max(c.width * c.height for c in cams)
+        self.cams, self.vertices = space.cams, space.vertices  # where shadow corners come from
+        self.width = max(c.width for c in self.cams)
+        self.raster = max(c.width * c.height for c in self.cams)
         self.A_inv, self.anchor = np.linalg.inv(A), anchor  # lights stay in anchor's free space
         used = grouping.group >= 0
         self.centre, self.normal, self.corners = (
@@ -120,7 +150,7 @@ class ShadowObjective:
         keys = np.concatenate(keys) if keys else np.zeros(0, np.int64)
         return np.isin(k * len(self.cams) * self.raster + self.key[i], keys)
 
-    def per_group(self, xs: np.ndarray, details: bool = False):
+    def per_group(self, xs: np.ndarray, details: bool = False) -> np.ndarray | tuple:
         """χ² per group (K, n) at light positions xs (K, 3) (or (n,) for one (3,)); with
         ``details`` (one position) also the smooth-only χ², the predicted-lit and -shadowed
         pixel counts and the observed lit-minus-shadowed contrast per group."""
@@ -140,7 +170,7 @@ class ShadowObjective:
                         - np.bincount(self.group, self.L * ~lit, n) / n0)  # fmt: skip
         return chi, chi0, n1, n0, contrast
 
-    def fisher(self, x: np.ndarray, step_m: float):
+    def fisher(self, x: np.ndarray, step_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The Gauss-Newton (Fisher) information of χ² at x, per group: ``F`` (n, 3, 3) and
         ``b`` (n, 3), ½∇²χ² ≈ Σ F and ½∇χ² = Σ b, in m⁻² and m⁻¹; and χ² per group (n,).
 
@@ -180,7 +210,9 @@ class ShadowObjective:
         return float(self.per_group(x)[self.active].sum()) / self.s0_sq + self.prior(x)
 
 
-def projection_residual(cols, L, group, n_groups) -> np.ndarray:
+def projection_residual(
+    cols: np.ndarray, L: np.ndarray, group: np.ndarray, n_groups: int
+) -> np.ndarray:
     """min_c |L - cols c|² per group (n_groups,), normal equations with a pseudo-inverse."""
     p = cols.shape[1]
     M = np.zeros((n_groups, p, p))
@@ -194,7 +226,9 @@ def projection_residual(cols, L, group, n_groups) -> np.ndarray:
     return np.maximum(np.bincount(group, L * L, n_groups) - explained, 0.0)
 
 
-def group_solve(cols, Y, group, n_groups):
+def group_solve(
+    cols: np.ndarray, Y: np.ndarray, group: np.ndarray, n_groups: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Least squares per group of each column of Y (N, m) on ``cols`` (N, p): coefficients
     (n_groups, p, m) and fitted values (N, m), normal equations with a pseudo-inverse."""
     p = cols.shape[1]

@@ -13,9 +13,12 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from relight.core.cameras import ViewCamera
+from relight.core.mesh_io import PolygonMesh
 from relight.light.visibility import (
     CORNERS,
     RAY_EPS_M,
@@ -24,7 +27,10 @@ from relight.light.visibility import (
     surface_hits,
     visible,
 )
-from relight.transport.raycast import offset_origins
+from relight.transport.raycast import RayCaster, offset_origins
+
+if TYPE_CHECKING:
+    from relight.light.refine import RefineOptions
 
 REGION_PIXELS = 200_000
 """The region where the light may change is found on at most this many pixels per view (every
@@ -47,7 +53,7 @@ class ShadowPixels:
     corners: np.ndarray  # (N, 4, 3) offset surface points of the pixel corners, metres
 
 
-def annotation_mask(shape, polylines, half: int) -> np.ndarray:
+def annotation_mask(shape: tuple[int, int], polylines: list, half: int) -> np.ndarray:
     """Pixels within ``half`` of annotated pixels and of the segments between them."""
     mask = np.zeros(shape, dtype=bool)
     for line in polylines:
@@ -79,98 +85,151 @@ def noise_map(radiance: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return out
 
 
-def select_pixels(views, caster, mesh, x0, A, annotations, opt, rng):
+PROBE = np.stack(np.meshgrid([-0.5, 0.0, 0.5], [-0.5, 0.0, 0.5]), -1).reshape(-1, 2)
+"""A pixel's corners, side midpoints and centre: offsets from its centre in pixels."""
+
+
+@dataclass(frozen=True, eq=False)
+class _ViewSurface:
+    """What a view's pixel rays hit (H·W pixels) and the every-``stride``-th pixels on a
+    surface (``hit``, flat indices) on which the region where the light changes is found."""
+
+    stride: int
+    points: np.ndarray  # (H·W, 3) first hits, metres
+    normals: np.ndarray  # (H·W, 3) camera-side unit normals
+    polygon: np.ndarray  # (H·W,) int, -1 on a miss
+    hit: np.ndarray  # (M,) int
+    origins: np.ndarray  # (M, 3) offset surface points of ``hit``
+
+
+def _view_surface(cam: ViewCamera, caster: RayCaster, mesh: PolygonMesh) -> _ViewSurface:
+    centres = cam.pixel_centers()
+    points, normals, polygon = surface_hits(cam, centres, caster, mesh.face_polygon)
+    # Where the light may change is found on every stride-th pixel of a large photo
+    stride = max(1, math.ceil(math.sqrt(cam.width * cam.height / REGION_PIXELS)))
+    u, v = np.floor(centres).astype(np.int64).T
+    hit = np.flatnonzero((polygon >= 0) & (u % stride == 0) & (v % stride == 0))
+    origins = offset_origins(points[hit], normals[hit], RAY_EPS_M)
+    return _ViewSurface(stride, points, normals, polygon, hit, origins)
+
+
+def _lit_by(surfaces: list[_ViewSurface], lights: np.ndarray, caster: RayCaster) -> list:
+    """Per view: bool (lights, sampled pixels), whether each light lights each pixel."""
+    out = []
+    for surf in surfaces:
+        origins, normals = surf.origins, surf.normals[surf.hit]
+        lit = np.zeros((len(lights), len(surf.hit)), dtype=bool)
+        for j, light in enumerate(lights):
+            lit[j] = shading(origins, normals, light) > 0
+            lit[j] &= visible(origins, np.broadcast_to(light, origins.shape), caster)
+        out.append(lit)
+    return out
+
+
+def _region(cam: ViewCamera, surf: _ViewSurface, lit: np.ndarray, annotated, opt) -> np.ndarray:
+    """bool (H, W): where the predicted direct light changes for lights in the ellipsoid
+    (dilated), and the windows around the view's annotated pixels."""
+    from scipy import ndimage
+
+    h, w, stride, hit = cam.height, cam.width, surf.stride, surf.hit
+    coarse = np.zeros((-(-h // stride), -(-w // stride)), dtype=bool)
+    coarse[hit // w // stride, hit % w // stride] = lit.any(axis=0) & ~lit.all(axis=0)
+    grow = -(-opt.dilate_px // stride) + (stride > 1)
+    coarse = ndimage.binary_dilation(coarse, iterations=grow) if grow else coarse
+    region = coarse[np.arange(h)[:, None] // stride, np.arange(w)[None] // stride]
+    if annotated is not None:
+        region |= annotation_mask((h, w), annotated, opt.window_px)
+    return region
+
+
+def _view_pixels(k: int, view: tuple, surf: _ViewSurface, idx: np.ndarray, scene: tuple):
+    """The chosen pixels ``idx`` of view k (``view``: camera, hdr) whose corners, side
+    midpoints and centre see one polygon, as the columns of :class:`ShadowPixels`; and the
+    rays cast. ``scene`` is (caster, mesh)."""
+    (cam, hdr), (caster, mesh) = view, scene
+    h, w = cam.height, cam.width
+    points, normals, polygon = surf.points, surf.normals, surf.polygon
+    centres = cam.pixel_centers()
+    sp, sn, spoly = surface_hits(cam, (centres[idx][:, None] + PROBE).reshape(-1, 2), caster,
+                                 mesh.face_polygon)  # fmt: skip
+    same = np.all(spoly.reshape(len(idx), 9) == polygon[idx][:, None], axis=1)
+    rows = [int(np.flatnonzero(np.all(PROBE == c, axis=1))[0]) for c in CORNERS]
+    sp_c, sn_c = (a.reshape(len(idx), 9, 3)[same][:, rows] for a in (sp, sn))
+    idx = idx[same]
+    radiance = np.asarray(hdr, dtype=np.float64).mean(axis=2)
+    chunk = dict(
+        view=np.full(len(idx), k), uv=centres[idx], polygon=polygon[idx],
+        L=radiance.ravel()[idx],
+        noise=noise_map(radiance, polygon.reshape(h, w)).reshape(-1, 2)[idx],
+        centre=offset_origins(points[idx], normals[idx], RAY_EPS_M), normal=normals[idx],
+        corners=offset_origins(
+            sp_c.reshape(-1, 3), sn_c.reshape(-1, 3), RAY_EPS_M).reshape(sp_c.shape),
+    )  # fmt: skip
+    return chunk, len(sp)
+
+
+def _tile_subset(cat: dict, opt, rng: np.random.Generator) -> dict:
+    """At most ``max_pixels`` pixels: a random subset of (view, tile) tiles beyond it."""
+    if len(cat["view"]) <= opt.max_pixels:
+        return cat
+    keys = np.stack([cat["view"], *np.floor(cat["uv"].T / opt.tile_px)], axis=1)
+    tiles = np.unique(keys, axis=0, return_inverse=True)[1].ravel()
+    counts = np.bincount(tiles)
+    order = rng.permutation(len(counts))
+    keep = np.isin(tiles, order[np.cumsum(counts[order]) <= opt.max_pixels])
+    return {key: value[keep] for key, value in cat.items()}
+
+
+def select_pixels(
+    views: list[tuple[ViewCamera, np.ndarray]],
+    caster: RayCaster,
+    mesh: PolygonMesh,
+    x0: np.ndarray,
+    A: np.ndarray,
+    annotations: list | None,
+    opt: RefineOptions,
+    rng: np.random.Generator,
+) -> tuple[ShadowPixels | None, np.ndarray, int]:
     """The pixels near the shadows (step 1), or None; the anchor of the free space; the rays.
 
     The anchor is x0, unless x0 lights less than half as many pixels as the best light
     sampled in the ellipsoid (it lies behind a wall or above the ceiling): then the sample
-    nearest to x0 (whitened) that lights at least that many.
+    nearest to x0 (whitened) that lights at least that many. ``opt``: the
+    :class:`relight.light.refine.RefineOptions`.
     """
-    from scipy import ndimage
-
     r = opt.search_sigma
     z = rng.normal(size=(opt.region_samples, 3))
     z *= r * rng.uniform(size=(len(z), 1)) ** (1 / 3) / np.linalg.norm(z, axis=1)[:, None]
     z = np.concatenate([np.zeros((1, 3)), np.eye(3) * r, -np.eye(3) * r, z])
-    probe = np.stack(np.meshgrid([-0.5, 0.0, 0.5], [-0.5, 0.0, 0.5]), -1).reshape(-1, 2)
-    rays, surfaces = 0, []
-    for cam, _ in views:
-        centres = cam.pixel_centers()
-        points, normals, polygon = surface_hits(cam, centres, caster, mesh.face_polygon)
-        # Where the light may change is found on every stride-th pixel of a large photo
-        stride = max(1, math.ceil(math.sqrt(cam.width * cam.height / REGION_PIXELS)))
-        u, v = np.floor(centres).astype(np.int64).T
-        hit = np.flatnonzero((polygon >= 0) & (u % stride == 0) & (v % stride == 0))
-        surfaces.append((stride, points, normals, polygon, hit,
-                         offset_origins(points[hit], normals[hit], RAY_EPS_M)))  # fmt: skip
-        rays += len(centres)
-
-    def lit_by(lights):  # per view: bool (lights, sampled pixels)
-        out = []
-        for _, _, normals, _, hit, origins in surfaces:
-            lit = np.zeros((len(lights), len(hit)), dtype=bool)
-            for j, light in enumerate(lights):
-                lit[j] = shading(origins, normals[hit], light) > 0
-                lit[j] &= visible(origins, np.broadcast_to(light, origins.shape), caster)
-            out.append(lit)
-        return out
+    surfaces = [_view_surface(cam, caster, mesh) for cam, _ in views]
+    rays = sum(cam.width * cam.height for cam, _ in views)
 
     # The anchor, then lights in the search region kept in its free space
-    lit = lit_by(x0 + z @ A.T)
+    lit = _lit_by(surfaces, x0 + z @ A.T, caster)
     count = sum(v.sum(axis=1) for v in lit)
     enough = np.flatnonzero(count >= 0.5 * count.max())
     anchor = x0 + z[enough[np.argmin(np.linalg.norm(z[enough], axis=1))]] @ A.T
-    lit = lit_by(reachable(anchor, x0 + z @ A.T, caster))
+    lit = _lit_by(surfaces, reachable(anchor, x0 + z @ A.T, caster), caster)
     rays += 2 * sum(v.size for v in lit)
     chunks = []
-    for k, (cam, hdr) in enumerate(views):
-        h, w = cam.height, cam.width
-        stride, points, normals, polygon, hit, _ = surfaces[k]
-        centres = cam.pixel_centers()
-
-        # Where the predicted direct light changes for lights in the ellipsoid (dilated)
-        coarse = np.zeros((-(-h // stride), -(-w // stride)), dtype=bool)
-        coarse[hit // w // stride, hit % w // stride] = lit[k].any(axis=0) & ~lit[k].all(axis=0)
-        grow = -(-opt.dilate_px // stride) + (stride > 1)
-        coarse = ndimage.binary_dilation(coarse, iterations=grow) if grow else coarse
-        region = coarse[np.arange(h)[:, None] // stride, np.arange(w)[None] // stride]
-        if annotations is not None and annotations[k] is not None:
-            region |= annotation_mask((h, w), annotations[k], opt.window_px)
-        idx = np.flatnonzero(region.ravel() & (polygon >= 0))
+    for k, (view, surf) in enumerate(zip(views, surfaces, strict=True)):
+        annotated = None if annotations is None else annotations[k]
+        region = _region(view[0], surf, lit[k], annotated, opt)
+        idx = np.flatnonzero(region.ravel() & (surf.polygon >= 0))
         if not len(idx):
             continue
-
-        # Keep the pixels whose corners, side midpoints and centre see one polygon
-        sp, sn, spoly = surface_hits(cam, (centres[idx][:, None] + probe).reshape(-1, 2), caster,
-                                 mesh.face_polygon)  # fmt: skip
-        rays += len(sp)
-        same = np.all(spoly.reshape(len(idx), 9) == polygon[idx][:, None], axis=1)
-        rows = [int(np.flatnonzero(np.all(probe == c, axis=1))[0]) for c in CORNERS]
-        sp, sn = (a.reshape(len(idx), 9, 3)[same][:, rows] for a in (sp, sn))
-        idx = idx[same]
-        radiance = np.asarray(hdr, dtype=np.float64).mean(axis=2)
-        chunks.append(dict(
-            view=np.full(len(idx), k), uv=centres[idx], polygon=polygon[idx],
-            L=radiance.ravel()[idx],
-            noise=noise_map(radiance, polygon.reshape(h, w)).reshape(-1, 2)[idx],
-            centre=offset_origins(points[idx], normals[idx], RAY_EPS_M), normal=normals[idx],
-            corners=offset_origins(
-                sp.reshape(-1, 3), sn.reshape(-1, 3), RAY_EPS_M).reshape(sp.shape),
-        ))  # fmt: skip
+        chunk, cast = _view_pixels(k, view, surf, idx, (caster, mesh))
+        rays += cast
+        chunks.append(chunk)
     if not chunks or not sum(len(c["view"]) for c in chunks):
         return None, anchor, rays
     cat = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]}
-    if len(cat["view"]) > opt.max_pixels:  # too many: a random subset of tiles
-        keys = np.stack([cat["view"], *np.floor(cat["uv"].T / opt.tile_px)], axis=1)
-        tiles = np.unique(keys, axis=0, return_inverse=True)[1].ravel()
-        counts = np.bincount(tiles)
-        order = rng.permutation(len(counts))
-        keep = np.isin(tiles, order[np.cumsum(counts[order]) <= opt.max_pixels])
-        cat = {key: value[keep] for key, value in cat.items()}
-    return ShadowPixels(**cat), anchor, rays
+    return ShadowPixels(**_tile_subset(cat, opt, rng)), anchor, rays
 
 
-def penumbra_px(pix: ShadowPixels, light: np.ndarray, extent: np.ndarray, caster) -> float:
+def penumbra_px(
+    pix: ShadowPixels, light: np.ndarray, extent: np.ndarray, caster: RayCaster
+) -> float:
     """90th percentile over the shadowed pixels of the penumbra a light box of ``extent`` at
     ``light`` casts, in pixels: extent × (occluder to surface) / (light to occluder) over the
     pixel's footprint."""

@@ -18,10 +18,14 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from relight.light.objective import ShadowObjective
+
+if TYPE_CHECKING:
+    from relight.light.refine import RefineOptions
 
 logger = logging.getLogger("relight.light.refine")
 
@@ -41,7 +45,9 @@ TRIM, TRIM_FACTOR = 0.95, 0.8771091946780277
 factor of a 3D Gaussian so truncated (E[χ²₃ | χ²₃ < q₀.₉₅] / 3)."""
 
 
-def nelder_mead(f: ShadowObjective, x: np.ndarray, scale: float, opt, budget: int | None = None):
+def nelder_mead(
+    f: ShadowObjective, x: np.ndarray, scale: float, opt: RefineOptions, budget: int | None = None
+) -> tuple[np.ndarray, float, bool]:
     """Nelder-Mead on ``f`` from x in the prior's whitened frame (initial simplex ``scale`` σ
     along its axes); the minimum, its value and whether it converged within the budget."""
     from scipy.optimize import minimize
@@ -79,7 +85,9 @@ def gaussian(F: np.ndarray, x: np.ndarray, s0_sq: float, A: np.ndarray) -> Poste
     return Posterior(x, 0.5 * (information + information.T), lam, axes)
 
 
-def newton_minimum(F, b, x, s0_sq: float, A, x0) -> np.ndarray:
+def newton_minimum(
+    F: np.ndarray, b: np.ndarray, x: np.ndarray, s0_sq: float, A: np.ndarray, x0: np.ndarray
+) -> np.ndarray:
     """One Gauss-Newton step from x on ``χ²/s0² + |A⁻¹(x - x0)|²``, from the data's Fisher
     information ``F`` (3, 3) and half-gradient ``b`` (3,) at x."""
     A_inv = np.linalg.inv(A)
@@ -87,7 +95,9 @@ def newton_minimum(F, b, x, s0_sq: float, A, x0) -> np.ndarray:
     return x - np.linalg.solve(F / s0_sq + prior, b / s0_sq + prior @ (x - x0))
 
 
-def posterior_at(f: ShadowObjective, x: np.ndarray, opt):
+def posterior_at(
+    f: ShadowObjective, x: np.ndarray, opt: RefineOptions
+) -> tuple[Posterior, np.ndarray, np.ndarray]:
     """The posterior at the search's minimum x. Along the directions the shadows determine x
     stays (the objective's minimum, which its small kinks, where a square's subdivision
     changes or a grazing face turns, keep a linearised step from improving); along the others
@@ -119,7 +129,14 @@ def posterior_at(f: ShadowObjective, x: np.ndarray, opt):
     return q, F, b
 
 
-def bootstrap(f: ShadowObjective, F: np.ndarray, b: np.ndarray, x, n, rng):
+def bootstrap(
+    f: ShadowObjective,
+    F: np.ndarray,
+    b: np.ndarray,
+    x: np.ndarray,
+    n: int,
+    rng: np.random.Generator,
+) -> np.ndarray | None:
     """Covariance of the posterior minimum (one Gauss-Newton step) over resamples of the
     active groups (None if n < 10 or fewer than 3 groups), trimmed to the central ``TRIM`` by
     Mahalanobis distance."""

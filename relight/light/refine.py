@@ -9,10 +9,10 @@ when the light does (every visible shadow edge cast by edges through one occlude
 light may slide along the line to that corner), the photographs hold no information along
 that line; the answer there is the prior's, and the result says so (``weak_directions``).
 
-Modules: :mod:`relight.light.visibility` (what a light lights of a pixel), :mod:`stages.
-light_pixels` (step 1), :mod:`relight.light.objective` (steps 2-3), :mod:`stages.
-light_posterior` (the local search and step 5); this one holds the options, the result and
-the sequence.
+Modules: :mod:`relight.light.visibility` (what a light lights of a pixel),
+:mod:`relight.light.pixels` (step 1), :mod:`relight.light.objective` (steps 2-3),
+:mod:`relight.light.search` (step 4), :mod:`relight.light.posterior` (the local search and
+step 5); this one holds the options, the result and the sequence.
 
 1. *Pixels*: those whose predicted direct light changes for lights sampled in the initial
    ``search_sigma`` ellipsoid, plus windows around annotated shadow pixels (and along the
@@ -81,7 +81,6 @@ mesh's vertices (one ray each per evaluation) and with ``search_sigma`` (the coa
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 from dataclasses import dataclass, field
@@ -90,26 +89,19 @@ import numpy as np
 
 from relight.core.cameras import ViewCamera
 from relight.core.mesh_io import PolygonMesh
-from relight.light.objective import MIN_GROUP_PIXELS, MIN_SIDE_PIXELS, PARAMS, ShadowObjective
-from relight.light.pixels import grouping, penumbra_px, select_pixels
-from relight.light.posterior import WEAK_RATIO, at_least_both, bootstrap, nelder_mead, posterior_at
-from relight.light.visibility import reachable
+from relight.light.objective import MIN_GROUP_PIXELS, SearchSpace, ShadowObjective
+from relight.light.pixels import Grouping, ShadowPixels, grouping, penumbra_px, select_pixels
+from relight.light.posterior import WEAK_RATIO, at_least_both, bootstrap, posterior_at
+from relight.light.search import best_start, coarse_grid, edge_groups, no_edges, settle
 from relight.transport.raycast import RayCaster
 
 logger = logging.getLogger(__name__)
 
-OUTLIER_FACTOR = 8.0
-"""A group whose reduced chi-square exceeds this × the median is dropped as unmodelled."""
 BOX_SAMPLES = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / (2 * math.sqrt(3))
 """Light-box samples (× extent): zero mean, the uniform box's variance extent²/12 per axis."""
 PENUMBRA_PX = 1.0
 """The light box is sampled when its penumbra (90th percentile at the start) reaches this many
 pixels; a narrower one, symmetric about the point light's edge, moves no fitted edge."""
-GRID_STEP = 2 / 3
-"""Spacing of the coarse grid, in initial σ (~900 points in the 4σ ball)."""
-STARTS, START_DISTANCE, START_EVALUATIONS = 3, 1.5, 40
-"""Nelder-Mead starts from the best grid points at least ``START_DISTANCE`` σ apart, each for
-``START_EVALUATIONS``; the best one goes on."""
 FLAT_CHI2 = 25.0
 """The objective is flat when the whole search region spans less than this (χ² units)."""
 
@@ -220,24 +212,6 @@ class LightRefinement:
         }
 
 
-def _edge_groups(f: ShadowObjective, x: np.ndarray, opt) -> tuple[int, np.ndarray]:
-    """Active groups at x with a predicted shadow edge that the photograph shows (χ² drop of
-    more than ``edge_chi2`` over the smooth-only model, lit side brighter); and χ² per group."""
-    chi, chi0, n1, n0, contrast = f.per_group(x, details=True)
-    edge = f.active & (n1 >= MIN_SIDE_PIXELS) & (n0 >= MIN_SIDE_PIXELS)
-    return int(np.sum(edge & (chi0 - chi > opt.edge_chi2) & (contrast > 0))), chi
-
-
-def _no_edges(f: ShadowObjective, x: np.ndarray, opt) -> str:
-    _, _, n1, n0, _ = f.per_group(x, details=True)
-    predicted = int(np.sum(f.active & (n1 >= MIN_SIDE_PIXELS) & (n0 >= MIN_SIDE_PIXELS)))
-    return (
-        f"no significant shadow edge in the photographs ({predicted} groups with a predicted "
-        f"edge, none explaining more than χ² {opt.edge_chi2:g} over a smooth model with a "
-        "lit-brighter-than-shadowed contrast)"
-    )
-
-
 def _check(initial_position, covariance, views, light_extent, annotations):
     """Validated inputs: x0, C0, A (C0 = A Aᵀ), extent, annotations as lists of polylines."""
     x0 = np.asarray(initial_position, dtype=np.float64)
@@ -284,6 +258,148 @@ def _check(initial_position, covariance, views, light_extent, annotations):
     return x0, C, V * np.sqrt(lam), extent, polylines
 
 
+@dataclass
+class _Run:
+    """One refinement as it goes: the prior (x0, C0 = A Aᵀ), the options, the warnings so far
+    and what the result reports of its cost and progress (``done``)."""
+
+    x0: np.ndarray
+    C0: np.ndarray
+    A: np.ndarray
+    opt: RefineOptions
+    warnings: list[str] = field(default_factory=list)
+    done: dict = field(
+        default_factory=lambda: dict(pixels_used=0, groups_used=0, rays_cast=0, evaluations=0)
+    )
+
+    def failed(self, why: str) -> LightRefinement:
+        """The result of a refinement that did not succeed: the initial position."""
+        logger.warning("light refinement: %s; keeping the initial position", why)
+        given = {"objective_before": math.nan, "objective_after": math.nan, "edge_groups": 0,
+                 "best_position": self.x0, **self.done}  # fmt: skip
+        return LightRefinement(position=self.x0, covariance=self.C0, converged=False, why=why,
+                               warnings=tuple(self.warnings), **given)  # fmt: skip
+
+
+@dataclass(frozen=True, eq=False)
+class _Objectives:
+    """The coarse and the fine objective over the chosen pixels, the fine one's groups, and
+    the rays spent choosing the pixels."""
+
+    coarse: ShadowObjective
+    fine: ShadowObjective
+    groups: Grouping
+    rays: int
+
+    def cost(self) -> dict:
+        c, f = self.coarse, self.fine
+        return dict(pixels_used=f.pixels, groups_used=int(f.active.sum()),
+                    rays_cast=self.rays + c.rays + f.rays,
+                    evaluations=c.evaluations + f.evaluations)  # fmt: skip
+
+
+def _objectives(
+    run: _Run, pix: ShadowPixels, scene: tuple, anchor: np.ndarray, extent, rays: int
+) -> _Objectives | None:
+    """The coarse and fine objectives (None when no group has enough pixels); ``scene`` is
+    (views, caster, mesh). The light box is sampled when its penumbra would reach a pixel."""
+    views, caster, mesh = scene
+    opt = run.opt
+    coarse_groups = grouping(pix, opt.coarse_tile_px, MIN_GROUP_PIXELS)
+    fine_groups = grouping(pix, opt.tile_px, MIN_GROUP_PIXELS)
+    if min(coarse_groups.n, fine_groups.n) == 0:
+        return None
+    offsets = np.zeros((1, 3))
+    if extent is not None and penumbra_px(pix, anchor, extent, caster) >= PENUMBRA_PX:
+        offsets = BOX_SAMPLES * extent
+    cams, vertices = [cam for cam, _ in views], np.unique(mesh.vertices, axis=0)
+    space = SearchSpace(caster, run.x0, run.A, anchor, cams, vertices)
+    return _Objectives(
+        ShadowObjective(pix, coarse_groups, False, offsets, space),
+        ShadowObjective(pix, fine_groups, True, offsets, space),
+        fine_groups,
+        rays,
+    )
+
+
+def _choose_pixels(
+    run: _Run, scene: tuple, annotated: list | None, extent, rng: np.random.Generator
+) -> tuple[_Objectives | None, np.ndarray]:
+    """Choose the pixels; the coarse and the fine objective over them (None: no group), and
+    the anchor of the free space; ``scene`` is (views, caster, mesh)."""
+    views, caster, mesh = scene
+    x0 = run.x0
+    pix, anchor, rays = select_pixels(views, caster, mesh, x0, run.A, annotated, run.opt, rng)
+    run.done["rays_cast"] = rays
+    if not np.array_equal(anchor, x0):
+        run.warnings.append(
+            f"the initial position {np.round(x0, 3).tolist()} m lights few pixels (behind a "
+            f"surface?); candidate lights stay in the free space of {np.round(anchor, 3).tolist()}"
+        )
+    return (None if pix is None else _objectives(run, pix, scene, anchor, extent, rays)), anchor
+
+
+def _distrust(run: _Run, spread: float, settled: bool, zb: float) -> str | None:
+    """Why the search's best point is not trusted, its shadow edges being in the photographs
+    (None when it is)."""
+    if spread < FLAT_CHI2:
+        return f"flat objective: χ² spans only {spread:.3g} over the search region"
+    if not settled:
+        return "the refinement did not settle (Nelder-Mead used its budget)"
+    if zb > run.opt.search_sigma:
+        return (
+            f"best point beyond the search region ({zb:.2f}σ from the start): the initial "
+            "position or its covariance is wrong, or the shadows are mismatched"
+        )
+    return None
+
+
+def _answer(
+    run: _Run, fine: ShadowObjective, post: tuple, chi: np.ndarray, rng: np.random.Generator
+) -> LightRefinement:
+    """Uncertainty, and the directions the shadows leave to the prior; ``post`` is the
+    posterior at the answer and the per-group Fisher information and half-gradients
+    (:func:`relight.light.posterior.posterior_at`)."""
+    q, F, b = post
+    x, x0, opt, done = q.x, run.x0, run.opt, run.done
+    cov = np.linalg.inv(q.information)
+    cov = 0.5 * (cov + cov.T)
+    boot = bootstrap(fine, F, b, x, opt.bootstrap, rng)
+    logger.info(
+        "light refinement: data / prior information %s along %s", np.round(q.ratio, 3).tolist(),
+        np.round(q.axes.T, 3).tolist(),
+    )  # fmt: skip
+    weak = [q.axes[:, k] for k in range(3) if q.ratio[k] < WEAK_RATIO]
+    if len(weak) == 3:
+        return run.failed(
+            f"the shadows carry less than {WEAK_RATIO:g}× the initial covariance's information "
+            "in every direction: nothing to add to the initial estimate"
+        )
+    if weak:
+        dirs = "; ".join(", ".join(f"{c:+.3f}" for c in w) for w in weak)
+        run.warnings.append(
+            f"the shadows determine only {3 - len(weak)} of 3 directions; along ({dirs}) they "
+            f"carry less than {WEAK_RATIO:g}× the initial covariance's information, and the "
+            "position there leans on the initial estimate"
+        )
+    zb = float(np.linalg.norm(fine.A_inv @ (x - x0)))
+    why = (
+        f"refined from {done['edge_groups']} shadow-edge groups: objective "
+        f"{done['objective_before']:.4g} -> {done['objective_after']:.4g}, "
+        f"moved {np.linalg.norm(x - x0) * 100:.1f} cm ({zb:.2f}σ); {3 - len(weak)} of 3 "
+        "directions determined by the shadows"
+    )
+    logger.info("light refinement: %s", why)
+    return LightRefinement(
+        position=x, covariance=at_least_both(cov, boot), converged=True, why=why,
+        fisher_covariance=cov, bootstrap_covariance=boot,
+        reduced_chi2=float(chi[fine.active].sum()) / fine.dof,
+        information_ratio=q.ratio, information_axes=q.axes.T,
+        determined_directions=3 - len(weak), weak_directions=np.array(weak).reshape(-1, 3),
+        warnings=tuple(run.warnings), **done,
+    )  # fmt: skip
+
+
 def refine_light_position(
     initial_position: np.ndarray,
     covariance: np.ndarray,
@@ -326,139 +442,38 @@ def refine_light_position(
     x0, C0, A, extent, annotated = _check(
         initial_position, covariance, views, light_extent, annotations
     )
-    warnings: list[str] = []
-    done: dict = dict(pixels_used=0, groups_used=0, rays_cast=0, evaluations=0)
+    run = _Run(x0, C0, A, opt)
 
-    def failed(why: str) -> LightRefinement:
-        logger.warning("light refinement: %s; keeping the initial position", why)
-        given = {"objective_before": math.nan, "objective_after": math.nan, "edge_groups": 0,
-                 "best_position": x0, **done}  # fmt: skip
-        return LightRefinement(position=x0, covariance=C0, converged=False, why=why,
-                               warnings=tuple(warnings), **given)  # fmt: skip
-
-    # Choose the pixels; the coarse and the fine objective
-    pix, anchor, rays = select_pixels(views, caster, mesh, x0, A, annotated, opt, rng)
-    done["rays_cast"] = rays
-    if not np.array_equal(anchor, x0):
-        warnings.append(
-            f"the initial position {np.round(x0, 3).tolist()} m lights few pixels (behind a "
-            f"surface?); candidate lights stay in the free space of {np.round(anchor, 3).tolist()}"
-        )
-    groups = (
-        None
-        if pix is None
-        else (
-            grouping(pix, opt.coarse_tile_px, MIN_GROUP_PIXELS),
-            grouping(pix, opt.tile_px, MIN_GROUP_PIXELS),
-        )
-    )
-    if groups is None or min(g.n for g in groups) == 0:
-        return failed(
+    obj, anchor = _choose_pixels(run, (views, caster, mesh), annotated, extent, rng)
+    if obj is None:
+        return run.failed(
             "no pixel's predicted direct light changes within the initial "
             f"{opt.search_sigma:g}σ ellipsoid and no annotated window: no shadow boundary to use"
         )
-    offsets = np.zeros((1, 3))
-    if extent is not None and penumbra_px(pix, anchor, extent, caster) >= PENUMBRA_PX:
-        offsets = BOX_SAMPLES * extent
-    cams, vertices = [cam for cam, _ in views], np.unique(mesh.vertices, axis=0)
-    coarse = ShadowObjective(pix, groups[0], False, offsets, caster, x0, A, anchor, cams, vertices)
-    fine = ShadowObjective(pix, groups[1], True, offsets, caster, x0, A, anchor, cams, vertices)
+    fine = obj.fine
 
-    def cost() -> dict:
-        return dict(pixels_used=fine.pixels, groups_used=int(fine.active.sum()),
-                    rays_cast=rays + coarse.rays + fine.rays,
-                    evaluations=coarse.evaluations + fine.evaluations)  # fmt: skip
-
-    # Coarse grid in the ellipsoid, at pixel centres, with big tiles
-    r = opt.search_sigma
-    ticks = np.arange(-r, r + 1e-9, GRID_STEP)
-    z = np.array([p for p in itertools.product(ticks, repeat=3) if np.linalg.norm(p) <= r])
-    grid = reachable(anchor, x0 + z @ A.T, caster)
-    values = coarse.per_group(grid).sum(axis=1) + np.array([coarse.prior(p) for p in grid])
-    spread = float(values.max() - values.min())
-
-    # Short Nelder-Mead runs on the fine objective from the best distinct grid points; the
-    # best goes on; the noise scale there; again, without outlier groups
-    starts: list[int] = []
-    for i in np.argsort(values):
-        if all(np.linalg.norm(z[i] - z[j]) >= START_DISTANCE for j in starts):
-            starts.append(int(i))
-        if len(starts) == STARTS:
-            break
-    runs = [nelder_mead(fine, grid[i], GRID_STEP, opt, START_EVALUATIONS) for i in starts]
-    x = min(runs, key=lambda run: run[1])[0]
-    if _edge_groups(fine, x, opt)[0] == 0:  # fail fast: nothing to refine on
-        done.update(cost(), best_position=x)
-        return failed(_no_edges(fine, x, opt))
-    x, _, _ = nelder_mead(fine, x, 0.5 * GRID_STEP, opt)
-    fine.shade_at = x  # the shading's distances, from near the answer
-    fine.s0_sq = max(float(fine.per_group(x).sum()) / fine.dof, 1.0)
-    x, _, settled = nelder_mead(fine, x, 0.1, opt)
-    chi, _, n1, n0, contrast = fine.per_group(x, details=True)
-    red = chi / np.maximum(groups[1].size - PARAMS, 1)
-    edge = (n1 >= MIN_SIDE_PIXELS) & (n0 >= MIN_SIDE_PIXELS)
-    bad = (edge & ~(contrast > 0)) | (red > OUTLIER_FACTOR * np.median(red))
-    if bad.any() and not bad.all():
-        warnings.append(f"{int(bad.sum())} of {groups[1].n} groups dropped (no shadow or misfit)")
-        fine.active = ~bad
-        fine.s0_sq = max(float(chi[fine.active].sum()) / fine.dof, 1.0)
-        x, _, settled = nelder_mead(fine, x, 0.1, opt)
+    # Coarse grid; Nelder-Mead from its best points, on until it settles
+    grid = coarse_grid(obj.coarse, anchor, caster, opt.search_sigma)
+    x = best_start(fine, grid, opt)
+    if edge_groups(fine, x, opt.edge_chi2)[0] == 0:  # fail fast: nothing to refine on
+        run.done.update(obj.cost(), best_position=x)
+        return run.failed(no_edges(fine, x, opt.edge_chi2))
+    x, settled = settle(fine, x, obj.groups, opt, run.warnings)
 
     # The shadows' Fisher information there; the posterior minimum along weak directions
-    q, F, b = posterior_at(fine, x, opt)
-    x = q.x
+    post = posterior_at(fine, x, opt)
+    x = post[0].x
     logger.info("light refinement: the search ends at %s m", np.round(x, 4).tolist())
     before, after = fine(x0), fine(x)
-    done.update(cost(), objective_before=before, objective_after=after, best_position=x)
+    run.done.update(obj.cost(), objective_before=before, objective_after=after, best_position=x)
 
     # Is there a shadow edge in the photograph, and is the objective informative?
-    edges, chi = _edge_groups(fine, x, opt)
-    done["edge_groups"] = edges
-    zb = float(np.linalg.norm(fine.A_inv @ (x - x0)))
+    edges, chi = edge_groups(fine, x, opt.edge_chi2)
+    run.done["edge_groups"] = edges
     if edges == 0:
-        return failed(_no_edges(fine, x, opt))
-    if spread < FLAT_CHI2:
-        return failed(f"flat objective: χ² spans only {spread:.3g} over the search region")
-    if not settled:
-        return failed("the refinement did not settle (Nelder-Mead used its budget)")
-    if zb > r:
-        return failed(
-            f"best point beyond the search region ({zb:.2f}σ from the start): the initial "
-            "position or its covariance is wrong, or the shadows are mismatched"
-        )
-
-    # Uncertainty, and the directions the shadows leave to the prior
-    cov = np.linalg.inv(q.information)
-    cov = 0.5 * (cov + cov.T)
-    boot = bootstrap(fine, F, b, x, opt.bootstrap, rng)
-    logger.info(
-        "light refinement: data / prior information %s along %s", np.round(q.ratio, 3).tolist(),
-        np.round(q.axes.T, 3).tolist(),
-    )  # fmt: skip
-    weak = [q.axes[:, k] for k in range(3) if q.ratio[k] < WEAK_RATIO]
-    if len(weak) == 3:
-        return failed(
-            f"the shadows carry less than {WEAK_RATIO:g}× the initial covariance's information "
-            "in every direction: nothing to add to the initial estimate"
-        )
-    if weak:
-        dirs = "; ".join(", ".join(f"{c:+.3f}" for c in w) for w in weak)
-        warnings.append(
-            f"the shadows determine only {3 - len(weak)} of 3 directions; along ({dirs}) they "
-            f"carry less than {WEAK_RATIO:g}× the initial covariance's information, and the "
-            "position there leans on the initial estimate"
-        )
-    why = (
-        f"refined from {edges} shadow-edge groups: objective {before:.4g} -> {after:.4g}, "
-        f"moved {np.linalg.norm(x - x0) * 100:.1f} cm ({zb:.2f}σ); {3 - len(weak)} of 3 "
-        "directions determined by the shadows"
-    )
-    logger.info("light refinement: %s", why)
-    return LightRefinement(
-        position=x, covariance=at_least_both(cov, boot), converged=True, why=why,
-        fisher_covariance=cov, bootstrap_covariance=boot,
-        reduced_chi2=float(chi[fine.active].sum()) / fine.dof,
-        information_ratio=q.ratio, information_axes=q.axes.T,
-        determined_directions=3 - len(weak), weak_directions=np.array(weak).reshape(-1, 3),
-        warnings=tuple(warnings), **done,
-    )  # fmt: skip
+        return run.failed(no_edges(fine, x, opt.edge_chi2))
+    zb = float(np.linalg.norm(fine.A_inv @ (x - x0)))
+    why = _distrust(run, grid.spread, settled, zb)
+    if why is not None:
+        return run.failed(why)
+    return _answer(run, fine, post, chi, rng)

@@ -27,7 +27,9 @@ CHORD_PROBE = 0.05
 chord between its crossings (at ¼, ½, ¾) are lit and shadowed as the chord says."""
 
 
-def surface_hits(cam: ViewCamera, pixels: np.ndarray, caster: RayCaster, face_polygon: np.ndarray):
+def surface_hits(
+    cam: ViewCamera, pixels: np.ndarray, caster: RayCaster, face_polygon: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """First hits of pixel rays: points (N,3), camera-side unit normals (N,3), polygon (N,)
     (-1 on a miss)."""
     origins, dirs = cam.pixel_rays(pixels)
@@ -73,13 +75,69 @@ def subdivide(corners: np.ndarray) -> np.ndarray:
     return np.einsum("kcp,mpx->mkcx", bilinear(child), corners).reshape(-1, 4, 3)
 
 
+def _multisect(corners, lit, cross, lights, caster):
+    """Multisect the sides whose corners differ, to the shadow edge (its first crossing):
+    the (square, side) of each crossed side and the bracket [lo, hi] of its crossing, in
+    units of the side from its first corner."""
+    rows, side = np.nonzero(cross)
+    p0, p1 = corners[rows, side], corners[rows, (side + 1) % 4]
+    lo, hi, state, at = np.zeros(len(rows)), np.ones(len(rows)), lit[rows, side], lights[rows]
+    steps = np.arange(1, SECTION_POINTS + 1) / (SECTION_POINTS + 1)
+    for _ in range(SECTION_ROUNDS if len(rows) else 0):
+        t = lo[:, None] + (hi - lo)[:, None] * steps  # (S, K)
+        p = p0[:, None] + t[..., None] * (p1 - p0)[:, None]
+        seen = visible(p.reshape(-1, 3), np.repeat(at, SECTION_POINTS, axis=0), caster)
+        differ = seen.reshape(t.shape) != state[:, None]
+        j = np.where(differ.any(axis=1), np.argmax(differ, axis=1), SECTION_POINTS)
+        grid = np.concatenate([lo[:, None], t, hi[:, None]], axis=1)
+        lo, hi = grid[np.arange(len(j)), j], grid[np.arange(len(j)), j + 1]
+    return rows, side, lo, hi
+
+
+def _lit_area(lit: np.ndarray, cross: np.ndarray, at_cross: np.ndarray) -> np.ndarray:
+    """The lit polygon's area (shoelace) of squares (E,) with a crossed side: its lit corners
+    and edge points ``at_cross`` (E, 4, 2) in order around the square."""
+    verts = np.stack([np.broadcast_to(CORNERS, at_cross.shape), at_cross], 2).reshape(-1, 8, 2)
+    valid = np.stack([lit, cross], 2).reshape(-1, 8)
+    order = np.argsort(~valid, axis=1, kind="stable")
+    v = np.take_along_axis(verts, order[..., None], axis=1)
+    count = valid.sum(axis=1, keepdims=True)
+    j = np.arange(8)[None]
+    w = np.take_along_axis(v, np.where(j + 1 < count, j + 1, 0)[..., None], axis=1)
+    term = np.where(j < count, v[..., 0] * w[..., 1] - w[..., 0] * v[..., 1], 0.0)
+    return np.clip(0.5 * np.abs(term.sum(axis=1)), 0.0, 1.0)
+
+
+def _straight(sq, lit, cross, at_cross, mid, lights, caster):
+    """Whether each square with two crossed sides has a straight shadow edge: the centre,
+    and points either side of the chord's middle (at ¼, ½, ¾) lit as the chord says; and the
+    rays cast. ``sq`` (T, 4, 3) corners, ``lit``/``cross`` (T, 4), ``at_cross`` (T, 4, 2)."""
+    first = np.argsort(~cross, axis=1, kind="stable")[:, :2]
+    a, b = (np.take_along_axis(at_cross, first[:, k, None, None], 1)[:, 0] for k in (0, 1))
+    ab = b - a
+    lit_corner = CORNERS[np.argmax(lit, axis=1)]
+
+    def lit_side(p):  # does the straight edge put p on the lit corner's side?
+        cr = lambda q: ab[:, 0] * (q - a)[:, 1] - ab[:, 1] * (q - a)[:, 0]  # noqa: E731
+        return np.sign(cr(p)) == np.sign(cr(lit_corner))
+
+    normal = np.stack([-ab[:, 1], ab[:, 0]], 1) / np.linalg.norm(ab, axis=1, keepdims=True)
+    probes = [a + f * ab + k * CHORD_PROBE * normal for f in (0.25, 0.5, 0.75) for k in (-1, 1)]
+    pts = np.concatenate([np.einsum("mc,mcx->mx", bilinear(p), sq) for p in probes])
+    seen = visible(pts, np.tile(lights, (len(probes), 1)), caster).reshape(len(probes), -1)
+    ok = lit_side(np.zeros_like(a)) == mid
+    for p, s in zip(probes, seen, strict=True):
+        ok &= lit_side(p) == s
+    return ok, seen.size
+
+
 def lit_fraction(
     corners: np.ndarray,
     lights: np.ndarray,
     caster: RayCaster,
     depth: int = 2,
     force: np.ndarray | None = None,
-):
+) -> tuple[np.ndarray, int]:
     """Lit fraction (M,) of squares on the surface whose corners are ``corners`` (M, 4, 3)
     (offset surface points, ``CORNERS`` order), each for its point light ``lights`` (M, 3);
     and the rays cast.
@@ -97,19 +155,7 @@ def lit_fraction(
     seen = visible(tests, np.concatenate([np.repeat(lights, 4, axis=0), lights]), caster)
     lit, mid = seen[: 4 * n].reshape(n, 4), seen[4 * n :]
     cross = lit != np.roll(lit, -1, axis=1)  # side k: from corner k to corner k + 1
-    rows, side = np.nonzero(cross)
-    p0, p1 = corners[rows, side], corners[rows, (side + 1) % 4]
-    # Multisect the sides whose corners differ, to the shadow edge (its first crossing)
-    lo, hi, state, at = np.zeros(len(rows)), np.ones(len(rows)), lit[rows, side], lights[rows]
-    steps = np.arange(1, SECTION_POINTS + 1) / (SECTION_POINTS + 1)
-    for _ in range(SECTION_ROUNDS if len(rows) else 0):
-        t = lo[:, None] + (hi - lo)[:, None] * steps  # (S, K)
-        p = p0[:, None] + t[..., None] * (p1 - p0)[:, None]
-        seen = visible(p.reshape(-1, 3), np.repeat(at, SECTION_POINTS, axis=0), caster)
-        differ = seen.reshape(t.shape) != state[:, None]
-        j = np.where(differ.any(axis=1), np.argmax(differ, axis=1), SECTION_POINTS)
-        grid = np.concatenate([lo[:, None], t, hi[:, None]], axis=1)
-        lo, hi = grid[np.arange(len(j)), j], grid[np.arange(len(j)), j + 1]
+    rows, side, lo, hi = _multisect(corners, lit, cross, lights, caster)
     rays = 5 * n + SECTION_ROUNDS * SECTION_POINTS * len(rows)
     frac = lit.all(axis=1).astype(np.float64)
     split = ~cross.any(axis=1) & (mid != lit[:, 0])
@@ -119,38 +165,16 @@ def lit_fraction(
         t = np.zeros((n, 4))
         t[rows, side] = 0.5 * (lo + hi)
         at_cross = CORNERS + t[edge][..., None] * (np.roll(CORNERS, -1, axis=0) - CORNERS)
-        verts = np.stack([np.broadcast_to(CORNERS, at_cross.shape), at_cross], 2).reshape(-1, 8, 2)
-        valid = np.stack([lit[edge], cross[edge]], 2).reshape(-1, 8)
-        order = np.argsort(~valid, axis=1, kind="stable")
-        v = np.take_along_axis(verts, order[..., None], axis=1)
-        count = valid.sum(axis=1, keepdims=True)
-        j = np.arange(8)[None]
-        w = np.take_along_axis(v, np.where(j + 1 < count, j + 1, 0)[..., None], axis=1)
-        term = np.where(j < count, v[..., 0] * w[..., 1] - w[..., 0] * v[..., 1], 0.0)
-        frac[edge] = np.clip(0.5 * np.abs(term.sum(axis=1)), 0.0, 1.0)
+        frac[edge] = _lit_area(lit[edge], cross[edge], at_cross)
         # Is the edge straight? The centre, and points either side of the chord's middle
         two = np.flatnonzero(cross[edge].sum(axis=1) == 2)
-        first = np.argsort(~cross[edge][two], axis=1, kind="stable")[:, :2]
-        a, b = (np.take_along_axis(at_cross[two], first[:, k, None, None], 1)[:, 0] for k in (0, 1))
-        ab = b - a
-        lit_corner = CORNERS[np.argmax(lit[edge][two], axis=1)]
-
-        def lit_side(p):  # does the straight edge put p on the lit corner's side?
-            cr = lambda q: ab[:, 0] * (q - a)[:, 1] - ab[:, 1] * (q - a)[:, 0]  # noqa: E731
-            return np.sign(cr(p)) == np.sign(cr(lit_corner))
-
-        normal = np.stack([-ab[:, 1], ab[:, 0]], 1) / np.linalg.norm(ab, axis=1, keepdims=True)
-        probes = [a + f * ab + k * CHORD_PROBE * normal for f in (0.25, 0.5, 0.75) for k in (-1, 1)]
-        sq = corners[edge[two]]
-        pts = np.concatenate([np.einsum("mc,mcx->mx", bilinear(p), sq) for p in probes])
-        at = np.tile(lights[edge[two]], (len(probes), 1))
-        seen = visible(pts, at, caster).reshape(len(probes), -1)
-        rays += seen.size
-        ok = lit_side(np.zeros_like(a)) == mid[edge[two]]
-        for p, s in zip(probes, seen, strict=True):
-            ok &= lit_side(p) == s
+        e2 = edge[two]
+        ok, cast = _straight(
+            corners[e2], lit[e2], cross[e2], at_cross[two], mid[e2], lights[e2], caster
+        )
+        rays += cast
         split[edge] = True
-        split[edge[two]] = ~ok
+        split[e2] = ~ok
     split |= force
     if depth and split.any():
         sub, more = lit_fraction(

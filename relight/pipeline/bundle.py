@@ -22,7 +22,7 @@ from pathlib import Path, PurePosixPath
 
 from pydantic import ValidationError
 
-from relight.pipeline.executor import DEFAULT_PLUGINS, load_plugins
+from relight.pipeline.executor import DEFAULT_PLUGINS, load_plugins, stage_package
 from relight.pipeline.manifest import Manifest
 
 
@@ -107,44 +107,61 @@ def _safe_member_name(name: str) -> str | None:
     return None
 
 
-def _extract_zip(archive: Path, dest: Path, limits: BundleLimits) -> list[Problem]:
+@dataclass(frozen=True)
+class _Member:
+    """An archive entry as the limits see it; ``kind_problem`` (a link, a device) is
+    checked before the size, ``ratio_problem`` (a zip bomb) after it."""
+
+    name: str
+    size: int
+    kind_problem: str | None = None
+    ratio_problem: str | None = None
+
+
+def _member_problems(archive: Path, members: list[_Member], limits: BundleLimits) -> list[Problem]:
+    """Every entry of an archive against the bundle limits, before anything is unpacked."""
+    if len(members) > limits.max_entries:
+        return [Problem(archive.name, f"{len(members)} entries; the limit is {limits.max_entries}")]
     problems: list[Problem] = []
+    total = 0
+    for m in members:
+        where = f"{archive.name}:{m.name}"
+        bad = _safe_member_name(m.name) or m.kind_problem
+        if bad:
+            problems.append(Problem(where, bad))
+        elif m.size > limits.max_file_bytes:
+            problems.append(Problem(where, f"{m.size} bytes; limit {limits.max_file_bytes}"))
+        elif m.ratio_problem:
+            problems.append(Problem(where, m.ratio_problem))
+        total += m.size
+    if total > limits.max_total_bytes:
+        problems.append(
+            Problem(archive.name, f"unpacks to {total} bytes; limit {limits.max_total_bytes}")
+        )
+    return problems
+
+
+def _zip_member(info: zipfile.ZipInfo, limits: BundleLimits) -> _Member:
+    link = stat.S_ISLNK(info.external_attr >> 16)
+    ratio = info.file_size / info.compress_size if info.compress_size else 0.0
+    return _Member(
+        info.filename,
+        info.file_size,
+        "links are not allowed in a bundle" if link else None,
+        f"compression ratio {ratio:.0f} looks like a zip bomb"
+        if ratio > limits.max_compression_ratio
+        else None,
+    )
+
+
+def _extract_zip(archive: Path, dest: Path, limits: BundleLimits) -> list[Problem]:
     try:
         zf = zipfile.ZipFile(archive)
     except zipfile.BadZipFile as exc:
         return [Problem(archive.name, f"not a readable zip file ({exc})")]
     with zf:
         infos = zf.infolist()
-        if len(infos) > limits.max_entries:
-            return [
-                Problem(archive.name, f"{len(infos)} entries; the limit is {limits.max_entries}")
-            ]
-        total = 0
-        for info in infos:
-            where = f"{archive.name}:{info.filename}"
-            bad = _safe_member_name(info.filename)
-            mode = info.external_attr >> 16
-            if bad:
-                problems.append(Problem(where, bad))
-            elif stat.S_ISLNK(mode):
-                problems.append(Problem(where, "links are not allowed in a bundle"))
-            elif info.file_size > limits.max_file_bytes:
-                problems.append(
-                    Problem(where, f"{info.file_size} bytes; limit {limits.max_file_bytes}")
-                )
-            elif (
-                info.compress_size
-                and info.file_size / info.compress_size > limits.max_compression_ratio
-            ):
-                ratio = info.file_size / info.compress_size
-                problems.append(
-                    Problem(where, f"compression ratio {ratio:.0f} looks like a zip bomb")
-                )
-            total += info.file_size
-        if total > limits.max_total_bytes:
-            problems.append(
-                Problem(archive.name, f"unpacks to {total} bytes; limit {limits.max_total_bytes}")
-            )
+        problems = _member_problems(archive, [_zip_member(i, limits) for i in infos], limits)
         if problems:
             return problems
         for info in infos:
@@ -166,7 +183,6 @@ def _extract_zip(archive: Path, dest: Path, limits: BundleLimits) -> list[Proble
 
 
 def _extract_tar(archive: Path, dest: Path, limits: BundleLimits) -> list[Problem]:
-    problems: list[Problem] = []
     try:
         tf = tarfile.open(archive)
     except tarfile.TarError as exc:
@@ -176,25 +192,15 @@ def _extract_tar(archive: Path, dest: Path, limits: BundleLimits) -> list[Proble
             members = tf.getmembers()
         except (tarfile.TarError, OSError, EOFError) as exc:
             return [Problem(archive.name, f"not a readable tar file ({exc})")]
-        if len(members) > limits.max_entries:
-            return [
-                Problem(archive.name, f"{len(members)} entries; the limit is {limits.max_entries}")
-            ]
-        total = 0
-        for m in members:
-            where = f"{archive.name}:{m.name}"
-            bad = _safe_member_name(m.name)
-            if bad:
-                problems.append(Problem(where, bad))
-            elif not (m.isfile() or m.isdir()):
-                problems.append(Problem(where, "only regular files and folders are allowed"))
-            elif m.size > limits.max_file_bytes:
-                problems.append(Problem(where, f"{m.size} bytes; limit {limits.max_file_bytes}"))
-            total += m.size
-        if total > limits.max_total_bytes:
-            problems.append(
-                Problem(archive.name, f"unpacks to {total} bytes; limit {limits.max_total_bytes}")
-            )
+        regular = "only regular files and folders are allowed"
+        problems = _member_problems(
+            archive,
+            [
+                _Member(m.name, m.size, None if m.isfile() or m.isdir() else regular)
+                for m in members
+            ],
+            limits,
+        )
         if problems:
             return problems
         tf.extractall(dest, filter="data")
@@ -333,9 +339,10 @@ def open_bundle(
         problems = check_references(root, manifest)
         bundle = Bundle(root=root, manifest=manifest, source=source, _tmp=tmp)
         if deep and not problems:
+            packages = [stage_package(p) for p in plugins]
             for name, check in _CHECKS:
                 module = check.__module__
-                if not any(module == p or module.startswith(p + ".") for p in plugins):
+                if not any(module == p or module.startswith(p + ".") for p in packages):
                     continue
                 try:
                     problems.extend(check(bundle))

@@ -85,7 +85,10 @@ class DaskExecutor:
             self.client = Client(self._cluster, set_as_default=False)
         else:
             self.client = Client(_address(address), timeout=timeout, set_as_default=False)
-        self.address = self.client.scheduler.address
+        scheduler = self.client.scheduler
+        if scheduler is None:
+            raise RuntimeError(f"executor {address!r}: no Dask scheduler")
+        self.address = scheduler.address
         self._lock = threading.Lock()
         self._pending: dict[str, tuple[Any, cf.Future[TaskResult], StageTask, Any]] = {}
         self._keys: dict[int, str] = {}
@@ -162,8 +165,8 @@ class DaskExecutor:
         """Cancel a submitted task (its future fails with DaskTaskCancelled)."""
         with self._lock:
             key = self._keys.get(id(future))
-            entry = self._pending.get(key) if key else None
-            if entry is not None:
+            entry = self._pending.get(key) if key is not None else None
+            if key is not None and entry is not None:
                 self._cancelled.add(key)
         if entry is not None and entry[0] is not None:
             entry[0].cancel()

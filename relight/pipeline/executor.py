@@ -1,7 +1,8 @@
 """Executors: where a stage body runs. They receive small references (a :class:`StageTask`:
 the store's root, the stage name, its parameters and its inputs' digests), never arrays, so
-the same task runs in this process, in a local process pool, or on a Dask worker that
-shares the artifact store.
+the same task runs in this process (``inline``), in the crash-proof local pool of worker
+processes (``local``, :mod:`relight.pipeline.worker_pool`), or on a Dask worker that shares
+the artifact store (:mod:`relight.pipeline.dask_executor`).
 
 ``execute_task`` is idempotent: if the run record for the task's key already exists it
 returns it without running (a retried or resumed task costs nothing).
@@ -11,11 +12,10 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import importlib
+import json
 import logging
-import multiprocessing
+import math
 import os
-import queue
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,7 +39,7 @@ def load_plugins(modules: tuple[str, ...] = DEFAULT_PLUGINS) -> None:
         importlib.import_module(name)
 
 
-def _stage_package(module_name: str) -> str:
+def stage_package(module_name: str) -> str:
     """The package whose stages a plugin module declares: its ``STAGE_PACKAGE`` (a module
     that imports stages from elsewhere, like ``relight.dag``), else the module itself."""
     return getattr(importlib.import_module(module_name), "STAGE_PACKAGE", module_name)
@@ -48,7 +48,7 @@ def _stage_package(module_name: str) -> str:
 def plugin_stages(modules: tuple[str, ...] = DEFAULT_PLUGINS) -> dict[str, StageSpec]:
     """The stages declared by these plugin modules (imported if needed)."""
     load_plugins(modules)
-    packages = [_stage_package(m) for m in modules]
+    packages = [stage_package(m) for m in modules]
     return {
         name: spec
         for name, spec in registered_stages().items()
@@ -121,8 +121,6 @@ def execute_task(task: StageTask, progress: ProgressFn | None = None) -> TaskRes
 
 def _jsonable(value: Any) -> Any:
     """Figures as plain JSON (numpy scalars and arrays converted, NaN refused)."""
-    import json
-    import math
 
     def convert(v: Any) -> Any:
         if isinstance(v, dict):
@@ -141,11 +139,16 @@ def _jsonable(value: Any) -> Any:
 
 
 class Executor(Protocol):
-    """Runs StageTasks; ``submit`` returns a concurrent.futures.Future of a TaskResult."""
+    """Runs StageTasks; ``submit`` returns a concurrent.futures.Future of a TaskResult and
+    sends the task's progress to ``progress`` (else to the executor's own callback)."""
 
     name: str
 
-    def submit(self, task: StageTask) -> cf.Future[TaskResult]: ...
+    def submit(
+        self, task: StageTask, progress: ProgressFn | None = None
+    ) -> cf.Future[TaskResult]: ...
+
+    def cancel(self, future: cf.Future[TaskResult]) -> None: ...
 
     def shutdown(self) -> None: ...
 
@@ -158,89 +161,35 @@ class InlineExecutor:
     def __init__(self, progress: ProgressFn | None = None) -> None:
         self._progress = progress
 
-    def submit(self, task: StageTask) -> cf.Future[TaskResult]:
+    def submit(self, task: StageTask, progress: ProgressFn | None = None) -> cf.Future[TaskResult]:
         future: cf.Future[TaskResult] = cf.Future()
         try:
-            future.set_result(execute_task(task, self._progress))
+            future.set_result(execute_task(task, progress or self._progress))
         except BaseException as exc:  # handed to the caller through the future
             future.set_exception(exc)
         return future
+
+    def cancel(self, future: cf.Future[TaskResult]) -> None:
+        """Nothing to cancel: a submitted task has already run."""
 
     def shutdown(self) -> None:
         pass
 
 
-_worker_queue: Any = None
-
-
-def _init_worker(progress_queue: Any) -> None:
-    global _worker_queue
-    _worker_queue = progress_queue
-
-
-def _queue_progress(stage: str, fraction: float, message: str) -> None:
-    if _worker_queue is not None:
-        _worker_queue.put((stage, fraction, message))
-
-
-def _run_in_worker(task: StageTask) -> TaskResult:
-    return execute_task(task, _queue_progress)
-
-
-class ProcessPoolExecutor:
-    """Runs tasks in a local pool of spawned processes; a stage that crashes its process
-    (a segfault, SIGKILL, out of memory) fails its task without taking the caller down."""
-
-    name = "local"
-
-    def __init__(self, workers: int = 1, progress: ProgressFn | None = None) -> None:
-        self._workers = workers
-        self._queue = multiprocessing.get_context("spawn").Queue()
-        self._pool = self._new_pool()
-        self._progress = progress
-        self._stop = threading.Event()
-        self._drain = threading.Thread(target=self._drain_progress, daemon=True)
-        self._drain.start()
-
-    def _drain_progress(self) -> None:
-        while not self._stop.is_set():
-            try:
-                stage, fraction, message = self._queue.get(timeout=0.2)
-            except (queue.Empty, EOFError, OSError):
-                continue
-            if self._progress is not None:
-                self._progress(stage, fraction, message)
-
-    def _new_pool(self) -> cf.ProcessPoolExecutor:
-        """A pool of ``workers`` spawned processes reporting progress to our queue."""
-        return cf.ProcessPoolExecutor(
-            max_workers=self._workers,
-            mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker,
-            initargs=(self._queue,),
-        )
-
-    def submit(self, task: StageTask) -> cf.Future[TaskResult]:
-        try:
-            return self._pool.submit(_run_in_worker, task)
-        except cf.process.BrokenProcessPool:
-            # A crashed stage broke the pool: later tasks get a fresh one
-            self._pool = self._new_pool()
-            return self._pool.submit(_run_in_worker, task)
-
-    def shutdown(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
-        self._stop.set()
-        self._drain.join(timeout=1)
-
-
-def make_executor(name: str, progress: ProgressFn | None = None, workers: int = 1) -> Executor:
-    """``inline``, ``local`` (process pool) or ``dask://host:port`` (a later issue)."""
+def make_executor(
+    name: str, progress: ProgressFn | None = None, workers: int = 1, max_crashes: int = 3
+) -> Executor:
+    """``inline``, ``local`` (the crash-proof :class:`~relight.pipeline.worker_pool.WorkerPool`
+    of ``workers`` processes; a stage that kills its worker ``max_crashes`` times fails) or
+    ``dask://host:port`` (``dask-local``: an in-process cluster)."""
     if name == "inline":
         return InlineExecutor(progress)
     if name == "local":
-        return ProcessPoolExecutor(workers=workers, progress=progress)
+        from relight.pipeline.worker_pool import WorkerPool
+
+        return WorkerPool(workers=workers, max_crashes=max_crashes, progress=progress)
     if name.startswith("dask://") or name == "dask-local":
-        module = importlib.import_module("relight.pipeline.dask_executor")
-        return module.DaskExecutor(name, progress=progress)
+        from relight.pipeline.dask_executor import DaskExecutor
+
+        return DaskExecutor(name, progress=progress)
     raise ValueError(f"unknown executor {name!r}: use 'inline', 'local' or 'dask://HOST:PORT'")

@@ -1,23 +1,20 @@
-"""Stage parameters: defaults from ``configs/defaults.toml``, overrides from ``--set``.
+"""Stage parameters: declared once, as the fields of each stage's params model (type,
+default, range, description); a run's overrides come from ``--set`` or the API.
 
 ``--set stage.param=value`` parses ``value`` as JSON when it can (numbers, booleans,
 lists) and as a string otherwise; pydantic then checks type and range. An unknown stage or
-parameter is an error naming it, never a silent default.
+parameter is an error that lists the valid ones, never a silent default.
 """
 
 from __future__ import annotations
 
 import json
-import tomllib
 from collections.abc import Iterable, Mapping
-from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
 from relight.pipeline.stage import StageParams, StageSpec
-
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "defaults.toml"
 
 
 class ParamError(ValueError):
@@ -40,19 +37,8 @@ def parse_overrides(items: Iterable[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def load_config(path: Path | None = None) -> dict[str, dict[str, Any]]:
-    """Stage parameter defaults from a TOML file with one table per stage."""
-    path = path or DEFAULT_CONFIG
-    if not path.is_file():
-        return {}
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamError(f"{path}: {exc}") from None
-    return {k: dict(v) for k, v in data.items() if isinstance(v, dict)}
-
-
 def merge(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Override layers merged per stage, later layers winning key by key."""
     out: dict[str, dict[str, Any]] = {}
     for layer in layers:
         for stage_name, values in layer.items():
@@ -60,20 +46,30 @@ def merge(*layers: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]
     return out
 
 
+def _unknown_keys(spec: StageSpec, given: Mapping[str, Any]) -> str | None:
+    """The error for keys that are not fields of the stage's params model, or None."""
+    extra = sorted(set(given) - set(spec.params.model_fields))
+    if not extra:
+        return None
+    fields = sorted(spec.params.model_fields)
+    valid = f"its parameters are {fields}" if fields else "it has no parameters"
+    return f"stage {spec.name!r} has no parameter(s) {extra}; {valid}"
+
+
 def resolve_params(
     specs: Mapping[str, StageSpec], values: Mapping[str, Mapping[str, Any]]
 ) -> dict[str, StageParams]:
-    """Validated parameters for every stage; raises ParamError naming the key."""
+    """Validated parameters for every stage: its model's defaults under ``values``.
+    Raises ParamError naming the key (and listing the valid stages or parameters)."""
     unknown = sorted(set(values) - set(specs))
     if unknown:
         raise ParamError(f"unknown stage(s) {unknown}; stages are {sorted(specs)}")
     out = {}
     for name, spec in specs.items():
         given = dict(values.get(name, {}))
-        extra = sorted(set(given) - set(spec.params.model_fields))
-        if extra:
-            fields = sorted(spec.params.model_fields)
-            raise ParamError(f"stage {name!r} has no parameter(s) {extra}; it has {fields}")
+        problem = _unknown_keys(spec, given)
+        if problem:
+            raise ParamError(problem)
         try:
             out[name] = spec.params(**given)
         except ValidationError as exc:
@@ -81,17 +77,6 @@ def resolve_params(
             loc = ".".join(str(p) for p in first["loc"])
             raise ParamError(f"{name}.{loc}: {first['msg']} (got {first.get('input')!r})") from None
     return out
-
-
-def stage_params(
-    specs: Mapping[str, StageSpec],
-    overrides: Mapping[str, Mapping[str, Any]],
-    config: Path | None = None,
-) -> dict[str, StageParams]:
-    """Every stage's parameters: the config file's defaults (for the stages present) under
-    the overrides; an unknown stage or parameter in the overrides is an error."""
-    defaults = {k: v for k, v in load_config(config).items() if k in specs}
-    return resolve_params(specs, merge(defaults, overrides))
 
 
 def describe_params(specs: Mapping[str, StageSpec]) -> list[dict[str, Any]]:

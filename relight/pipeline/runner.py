@@ -50,7 +50,7 @@ class StageOutcome:
     error: str | None = None
 
     def to_json(self) -> dict[str, Any]:
-        out = {"stage": self.name, "status": self.status, "reason": self.reason}
+        out: dict[str, Any] = {"stage": self.name, "status": self.status, "reason": self.reason}
         out.update({"seconds": round(self.seconds, 4), "figures": self.figures, "key": self.key})
         if self.error:
             out["error"] = self.error
@@ -139,6 +139,72 @@ def _why_run(store: ArtifactStore, spec: StageSpec, task: StageTask) -> str:
     return "; ".join(reasons) or "no cached result for this key"
 
 
+def _error_message(stage: str, exc: Exception) -> str:
+    """What a failed stage's outcome says: a StageFailure's message as is, a missing
+    implementation as such, anything else as an internal error (logged with its traceback)."""
+    if isinstance(exc, StageFailure):
+        return str(exc)
+    if isinstance(exc, NotImplementedError):
+        return f"not implemented yet: {exc}"
+    log.error("stage %s crashed: %s: %s", stage, type(exc).__name__, exc)
+    log.debug("".join(traceback.format_exception(exc)))
+    return f"internal error: {type(exc).__name__}: {exc}"
+
+
+@dataclass(frozen=True)
+class _Submitted:
+    """A stage task handed to the executor, and why it runs."""
+
+    spec: StageSpec
+    task: StageTask
+    reason: str
+    future: cf.Future[TaskResult]
+    start: float
+
+    def outcome(self) -> StageOutcome:
+        """The outcome once ``future`` is done: ``ran`` with the result, or ``failed``."""
+        name, key = self.spec.name, self.task.key
+        seconds = time.perf_counter() - self.start
+        try:
+            result = self.future.result()
+        except Exception as exc:
+            return StageOutcome(
+                name,
+                "failed",
+                self.reason,
+                key=key,
+                seconds=seconds,
+                error=_error_message(name, exc),
+            )
+        return StageOutcome(
+            name,
+            "ran",
+            self.reason,
+            key=key,
+            seconds=result.seconds,
+            figures=result.figures,
+            outputs=result.outputs,
+        )
+
+
+@dataclass
+class _Walk:
+    """One plan or run in progress: the scene's sources and facts, the artifacts known so
+    far (name -> digest) and the outcome of every stage decided."""
+
+    sources: Mapping[str, str]
+    facts: SceneFacts
+    artifacts: dict[str, str]
+    outcomes: dict[str, StageOutcome] = field(default_factory=dict)
+
+    def record(self, outcome: StageOutcome) -> None:
+        self.outcomes[outcome.name] = outcome
+        self.artifacts.update(outcome.outputs)
+
+    def result(self, order: list[StageSpec]) -> RunResult:
+        return RunResult([self.outcomes[s.name] for s in order], self.artifacts)
+
+
 class DagRunner:
     """Plans and runs the registered stages for one scene's sources."""
 
@@ -173,19 +239,17 @@ class DagRunner:
         )
 
     def _static_decision(
-        self,
-        spec: StageSpec,
-        sources: Mapping[str, str],
-        facts: SceneFacts,
-        available: set[str] | Mapping[str, str],
-        outcomes: Mapping[str, StageOutcome],
+        self, spec: StageSpec, state: _Walk, available: set[str] | Mapping[str, str]
     ) -> StageOutcome | None:
-        given = [o for o in spec.outputs if o in sources]
+        """Skipped or not run before any cache look-up: the bundle gives an output, the
+        scene does not need the stage, or a required input is not ``available``."""
+        given = [o for o in spec.outputs if o in state.sources]
         if given:
             return StageOutcome(spec.name, "skipped", f"bundle gives {', '.join(given)}")
-        reason = spec.needed(facts)
+        reason = spec.needed(state.facts)
         if reason:
             return StageOutcome(spec.name, "skipped", reason)
+        outcomes = state.outcomes
         for artifact in spec.inputs.values():
             if artifact in available:
                 continue
@@ -203,145 +267,98 @@ class DagRunner:
             return StageOutcome(spec.name, status, f"needs {artifact} ({why})")
         return None
 
+    def _cached(self, spec: StageSpec, task: StageTask) -> StageOutcome | None:
+        """The outcome of a stage whose result for this key is committed, else None."""
+        record = self.store.read_record(task.key)
+        if record is None:
+            return None
+        return StageOutcome(
+            spec.name,
+            "cached",
+            "result for this key is committed",
+            key=task.key,
+            figures=record.figures,
+            outputs=record.outputs,
+        )
+
+    def _planned(self, spec: StageSpec, state: _Walk, unknown: set[str]) -> StageOutcome:
+        """What a run would do with one stage; ``unknown`` holds the artifacts of stages
+        that will run (their digests are not known before they do)."""
+        outcome = self._static_decision(spec, state, set(state.artifacts) | unknown)
+        if outcome is not None:
+            return outcome
+        pending = sorted({self.producer[a] for a in spec.all_inputs.values() if a in unknown})
+        if pending:
+            return StageOutcome(
+                spec.name,
+                "will run",
+                f"after {', '.join(pending)} (cached if their outputs are unchanged)",
+            )
+        task = self._task(spec, state.artifacts)
+        cached = self._cached(spec, task)
+        if cached is not None:
+            return cached
+        return StageOutcome(spec.name, "will run", _why_run(self.store, spec, task), key=task.key)
+
     def plan(self, sources: Mapping[str, str], facts: SceneFacts) -> RunResult:
         """What a run would do, without running anything."""
-        artifacts = dict(sources)
-        outcomes: dict[str, StageOutcome] = {}
+        state = _Walk(sources, facts, dict(sources))
         unknown: set[str] = set()
         for spec in self.order:
-            available = set(artifacts) | unknown
-            outcome = self._static_decision(spec, sources, facts, available, outcomes)
-            if outcome is None:
-                pending = sorted(
-                    {self.producer[a] for a in spec.all_inputs.values() if a in unknown}
-                )
-                if pending:
-                    outcome = StageOutcome(
-                        spec.name,
-                        "will run",
-                        f"after {', '.join(pending)} (cached if their outputs are unchanged)",
-                    )
-                else:
-                    task = self._task(spec, artifacts)
-                    record = self.store.read_record(task.key)
-                    if record is not None:
-                        outcome = StageOutcome(
-                            spec.name,
-                            "cached",
-                            "result for this key is committed",
-                            key=task.key,
-                            outputs=record.outputs,
-                        )
-                    else:
-                        outcome = StageOutcome(
-                            spec.name, "will run", _why_run(self.store, spec, task), key=task.key
-                        )
+            outcome = self._planned(spec, state, unknown)
             if outcome.status == "will run":
                 unknown.update(spec.outputs)
-            artifacts.update(outcome.outputs)
-            outcomes[spec.name] = outcome
-        return RunResult([outcomes[s.name] for s in self.order], artifacts)
+            state.record(outcome)
+        return state.result(self.order)
+
+    def _deps_done(self, spec: StageSpec, outcomes: Mapping[str, StageOutcome]) -> bool:
+        """Whether every stage producing an input of ``spec`` has its outcome."""
+        return all(
+            self.producer.get(a) in outcomes
+            or a not in self.producer
+            or self.producer[a] == spec.name
+            for a in spec.all_inputs.values()
+        )
+
+    def _start(
+        self, spec: StageSpec, state: _Walk, executor: Executor
+    ) -> StageOutcome | _Submitted:
+        """Decide a stage whose upstream is done: its final outcome (skipped, not run,
+        cached), or its task submitted to the executor."""
+        outcome = self._static_decision(spec, state, state.artifacts)
+        if outcome is not None:
+            return outcome
+        task = self._task(spec, state.artifacts)
+        cached = self._cached(spec, task)
+        if cached is not None:
+            return cached
+        reason = _why_run(self.store, spec, task)
+        if self.on_event is not None:
+            self.on_event(StageOutcome(spec.name, "will run", reason, key=task.key))
+        future = executor.submit(task)
+        return _Submitted(spec, task, reason, future, time.perf_counter())
 
     def run(self, sources: Mapping[str, str], facts: SceneFacts, executor: Executor) -> RunResult:
         """Run every needed stage; independent stages go to the executor together."""
-        artifacts = dict(sources)
-        outcomes: dict[str, StageOutcome] = {}
-        running: dict[cf.Future[TaskResult], tuple[StageSpec, StageTask, str, float]] = {}
+        state = _Walk(sources, facts, dict(sources))
+        running: dict[cf.Future[TaskResult], _Submitted] = {}
         remaining = list(self.order)
 
-        def deps_done(spec: StageSpec) -> bool:
-            return all(
-                self.producer.get(a) in outcomes
-                or a not in self.producer
-                or self.producer[a] == spec.name
-                for a in spec.all_inputs.values()
-            )
-
         def finish(outcome: StageOutcome) -> None:
-            outcomes[outcome.name] = outcome
-            artifacts.update(outcome.outputs)
+            state.record(outcome)
             if self.on_event is not None:
                 self.on_event(outcome)
 
         while remaining or running:
-            for spec in [s for s in remaining if deps_done(s)]:
+            for spec in [s for s in remaining if self._deps_done(s, state.outcomes)]:
                 remaining.remove(spec)
-                outcome = self._static_decision(spec, sources, facts, artifacts, outcomes)
-                if outcome is not None:
-                    finish(outcome)
-                    continue
-                task = self._task(spec, artifacts)
-                record = self.store.read_record(task.key)
-                if record is not None:
-                    finish(
-                        StageOutcome(
-                            spec.name,
-                            "cached",
-                            "result for this key is committed",
-                            key=task.key,
-                            seconds=0.0,
-                            figures=record.figures,
-                            outputs=record.outputs,
-                        )
-                    )
-                    continue
-                reason = _why_run(self.store, spec, task)
-                if self.on_event is not None:
-                    self.on_event(StageOutcome(spec.name, "will run", reason, key=task.key))
-                running[executor.submit(task)] = (spec, task, reason, time.perf_counter())
-            if not running:
-                continue
-            done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
-            for future in done:
-                spec, task, reason, start = running.pop(future)
-                elapsed = time.perf_counter() - start
-                try:
-                    result = future.result()
-                except StageFailure as exc:
-                    finish(
-                        StageOutcome(
-                            spec.name,
-                            "failed",
-                            reason,
-                            key=task.key,
-                            seconds=elapsed,
-                            error=str(exc),
-                        )
-                    )
-                except NotImplementedError as exc:
-                    finish(
-                        StageOutcome(
-                            spec.name,
-                            "failed",
-                            reason,
-                            key=task.key,
-                            seconds=elapsed,
-                            error=f"not implemented yet: {exc}",
-                        )
-                    )
-                except Exception as exc:
-                    log.error("stage %s crashed: %s: %s", spec.name, type(exc).__name__, exc)
-                    log.debug("".join(traceback.format_exception(exc)))
-                    finish(
-                        StageOutcome(
-                            spec.name,
-                            "failed",
-                            reason,
-                            key=task.key,
-                            seconds=elapsed,
-                            error=f"internal error: {type(exc).__name__}: {exc}",
-                        )
-                    )
+                step = self._start(spec, state, executor)
+                if isinstance(step, StageOutcome):
+                    finish(step)
                 else:
-                    finish(
-                        StageOutcome(
-                            spec.name,
-                            "ran",
-                            reason,
-                            key=task.key,
-                            seconds=result.seconds,
-                            figures=result.figures,
-                            outputs=result.outputs,
-                        )
-                    )
-        return RunResult([outcomes[s.name] for s in self.order], artifacts)
+                    running[step.future] = step
+            if running:
+                done, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
+                for future in done:
+                    finish(running.pop(future).outcome())
+        return state.result(self.order)

@@ -174,7 +174,10 @@ class ArtifactStore:
 
     def tree_files(self, digest: str) -> list[dict[str, Any]]:
         """The listing of a tree: path, size and sha256 of every file."""
-        return json.loads((self.tree_path(digest) / TREE_LISTING).read_text())
+        listing: list[dict[str, Any]] = json.loads(
+            (self.tree_path(digest) / TREE_LISTING).read_text()
+        )
+        return listing
 
     def verify_tree(self, digest: str) -> bool:
         """Recompute a tree's digest from its bytes."""

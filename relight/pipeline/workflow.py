@@ -20,10 +20,10 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from relight.pipeline import params as params_mod
 from relight.pipeline.bundle import Bundle, BundleError, Problem, open_bundle
 from relight.pipeline.executor import DEFAULT_PLUGINS, Executor, plugin_stages
 from relight.pipeline.manifest import Render
+from relight.pipeline.params import resolve_params
 from relight.pipeline.runner import DagRunner, RunResult, StageOutcome
 from relight.pipeline.sources import put_sources, render_sources
 from relight.pipeline.stage import SceneFacts
@@ -51,13 +51,12 @@ def prepare(
     store: ArtifactStore,
     bundle: Bundle,
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
-    config: Path | None = None,
     plugins: tuple[str, ...] = DEFAULT_PLUGINS,
     on_event: Callable[[StageOutcome], None] | None = None,
 ) -> Prepared:
     """Store the bundle's sources and resolve every stage's parameters."""
     specs = plugin_stages(plugins)
-    resolved = params_mod.stage_params(specs, overrides or {}, config)
+    resolved = resolve_params(specs, overrides or {})
     sources = put_sources(store, bundle)
     facts = SceneFacts(frozenset(sources), bundle.manifest.model_dump(mode="json"))
     runner = DagRunner(store, specs, resolved, plugins=plugins, on_event=on_event)
@@ -237,7 +236,7 @@ def render_run(
     store = ArtifactStore(meta["store"])
     plugins = tuple(meta.get("plugins", DEFAULT_PLUGINS))
     specs = plugin_stages(plugins)
-    resolved = params_mod.stage_params(specs, meta.get("overrides", {}))
+    resolved = resolve_params(specs, meta.get("overrides", {}))
     sources = {k: v for k, v in meta["sources"].items() if not k.startswith("render.")}
     sources.update(render_sources(store, render, placement.parent))
     manifest = dict(meta["manifest"])

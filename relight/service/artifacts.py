@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import mimetypes
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -159,6 +159,6 @@ def _store_of(run_dir: Path) -> ArtifactStore | None:
     return ArtifactStore(json.loads(meta.read_text())["store"])
 
 
-def public(files: list[Mapping[str, Any]]) -> list[dict[str, Any]]:
+def public(files: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Listing entries without the server-side path."""
     return [{k: v for k, v in f.items() if k != "path"} for f in files]

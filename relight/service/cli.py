@@ -19,15 +19,15 @@ import argparse
 import json
 import logging
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from relight.pipeline import params as params_mod
 from relight.pipeline.bundle import BundleError, open_bundle
-from relight.pipeline.executor import load_plugins, make_executor
+from relight.pipeline.executor import load_plugins, make_executor, plugin_stages
 from relight.pipeline.manifest import Manifest
+from relight.pipeline.params import ParamError, describe_params, parse_overrides, resolve_params
 from relight.pipeline.runner import RunResult, StageOutcome
-from relight.pipeline.stage import registered_stages
 from relight.pipeline.workflow import plan_bundle, render_run, run_bundle
 
 EXIT_BAD_INPUT = 2
@@ -80,7 +80,11 @@ def _print_plan(result: RunResult) -> None:
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
-    return params_mod.parse_overrides(args.set or [])
+    """The ``--set`` overrides, checked against every stage's parameters before any work
+    (an unknown stage or parameter is a ParamError that lists the valid ones)."""
+    overrides = parse_overrides(args.set or [])
+    resolve_params(plugin_stages(), overrides)
+    return overrides
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -137,8 +141,7 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 
 def cmd_options(args: argparse.Namespace) -> int:
-    load_plugins()
-    for row in params_mod.describe_params(registered_stages()):
+    for row in describe_params(plugin_stages()):
         rng = ""
         if row["minimum"] is not None or row["maximum"] is not None:
             rng = f" [{row['minimum']}, {row['maximum']}]"
@@ -150,10 +153,9 @@ def cmd_options(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import importlib
+    from relight.service.server import serve  # the web stack only when serving
 
-    server = importlib.import_module("relight.service.server")
-    return server.serve(args)
+    return serve(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -161,12 +163,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    def common(p: argparse.ArgumentParser, execution: bool = False) -> None:
+    def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--cache", type=Path, default=None, help="artifact store folder")
         p.add_argument("--set", action="append", metavar="STAGE.PARAM=VALUE", help="override")
-        if execution:
-            p.add_argument("--executor", default="local", help="inline, local or dask://HOST:PORT")
-            p.add_argument("--workers", type=int, default=1, help="local process pool size")
+
+    def execution(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--executor", default="local", help="inline, local or dask://HOST:PORT")
+        p.add_argument("--workers", type=int, default=1, help="local worker processes")
 
     p = sub.add_parser("validate", help="check a bundle and report every problem")
     p.add_argument("bundle", type=Path)
@@ -178,12 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run the whole pipeline on a bundle")
     p.add_argument("bundle", type=Path)
     p.add_argument("--out", type=Path, required=True, help="run directory to write")
-    common(p, execution=True)
+    common(p)
+    execution(p)
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("render", help="a new object insertion from a finished run")
     p.add_argument("run_dir", type=Path)
     p.add_argument("--placement", type=Path, required=True, help="JSON: the render section")
-    common(p, execution=True)
+    execution(p)  # the run's store and parameters are those of RUN_DIR
     p.set_defaults(func=cmd_render)
     p = sub.add_parser("schema", help="print the JSON Schema of scene.json")
     p.set_defaults(func=cmd_schema)
@@ -215,13 +219,14 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
     )
     try:
-        return args.func(args)
+        command: Callable[[argparse.Namespace], int] = args.func
+        return command(args)
     except BundleError as exc:
         print(f"invalid bundle: {len(exc.problems)} problem(s)", file=sys.stderr)
         for problem in exc.problems:
             print(f"  {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except params_mod.ParamError as exc:
+    except ParamError as exc:
         print(f"invalid parameter: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

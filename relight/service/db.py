@@ -3,8 +3,13 @@
 SQLite runs in WAL mode with ``synchronous=FULL``, so a committed row survives a killed
 process (and a power cut); write transactions start with ``BEGIN IMMEDIATE`` so two
 writers queue on the lock instead of failing on a read-to-write upgrade. The schema is
-created and upgraded by Alembic (``alembic/`` at the repository root) for both databases:
-:func:`migrate` runs ``alembic upgrade head`` on start-up.
+created and upgraded by Alembic (the migrations ship inside the package, in
+``relight/service/migrations/``) for both databases: :func:`migrate` runs ``alembic upgrade
+head`` on start-up. By hand, or to write a new revision::
+
+    python -c "from relight.service.db import migrate; migrate('postgresql://...')"
+    python -c "from alembic import command; from relight.service.db import alembic_config; \
+        command.revision(alembic_config('sqlite:///x.db'), 'what changed', autogenerate=True)"
 
 Tables: ``tenants`` and ``api_keys`` (hashed), ``jobs`` (one row per accepted job: state,
 every stage's outcome, the artifact listing), ``uploads`` (resumable uploads), ``renders``
@@ -19,7 +24,7 @@ import datetime as dt
 import logging
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import (
     JSON,
@@ -39,10 +44,13 @@ from sqlalchemy import (
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
+if TYPE_CHECKING:
+    from alembic.config import Config as AlembicConfig
+
 log = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parents[2]
-ALEMBIC_INI = REPO_ROOT / "alembic.ini"
+MIGRATIONS = Path(__file__).resolve().with_name("migrations")
+"""Alembic's script folder (env.py, script.py.mako, versions/), inside the package."""
 
 
 def utcnow() -> dt.datetime:
@@ -255,7 +263,7 @@ def make_engine(url: str) -> Engine:
 
 
 HEAD_REVISION = "0001"
-"""The newest migration in ``alembic/versions`` (a test checks they agree)."""
+"""The newest migration in ``migrations/versions`` (a test checks they agree)."""
 
 
 def current_revision(url: str) -> str | None:
@@ -267,9 +275,22 @@ def current_revision(url: str) -> str | None:
         with engine.connect() as conn:
             if not inspect(conn).has_table("alembic_version"):
                 return None
-            return conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+            revision = conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+            return None if revision is None else str(revision)
     finally:
         engine.dispose()
+
+
+def alembic_config(url: str) -> AlembicConfig:
+    """Alembic's configuration for this database, without an ini file: the package's
+    migrations folder, the URL (read by ``migrations/env.py``), Alembic's logging left alone."""
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    cfg.attributes["url"] = url
+    cfg.attributes["configure_logging"] = False
+    return cfg
 
 
 def migrate(url: str) -> None:
@@ -277,12 +298,6 @@ def migrate(url: str) -> None:
     database already at :data:`HEAD_REVISION` is left alone without loading Alembic."""
     if current_revision(url) == HEAD_REVISION:
         return
-    from alembic.config import Config
-
     from alembic import command
 
-    cfg = Config(str(ALEMBIC_INI))
-    cfg.set_main_option("script_location", str(REPO_ROOT / "alembic"))
-    cfg.attributes["url"] = url
-    cfg.attributes["configure_logging"] = False
-    command.upgrade(cfg, "head")
+    command.upgrade(alembic_config(url), "head")

@@ -32,7 +32,7 @@ class ServiceState:
 
 
 def get_state(request: Request) -> ServiceState:
-    state = getattr(request.app.state, "relight", None)
+    state: ServiceState | None = getattr(request.app.state, "relight", None)
     if state is None:
         raise ApiError(503, "the service is starting")
     return state

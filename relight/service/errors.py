@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -84,7 +85,7 @@ def _json(status: int, body: dict[str, Any], headers: dict[str, str] | None = No
     return JSONResponse(body, status_code=status, headers=headers)
 
 
-def validation_problems(errors: list[dict[str, Any]]) -> list[tuple[str, str]]:
+def validation_problems(errors: Sequence[Mapping[str, Any]]) -> list[tuple[str, str]]:
     """(where, message) of pydantic / FastAPI validation errors."""
     out = []
     for err in errors[:50]:

@@ -7,17 +7,28 @@ tenant, renders by their job.
 
 from __future__ import annotations
 
-from typing import TypeVar
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
+from relight.service.db import Job, Render
 from relight.service.errors import ApiError
 
-Row = TypeVar("Row")
+if TYPE_CHECKING:
+    from relight.service.deps import ServiceState
+
+Row = TypeVar("Row", Job, Render)
 
 
 def replayed(
-    state, model: type[Row], scope: dict, key: str | None, request_sha: str, noun: str
+    state: ServiceState,
+    model: type[Row],
+    scope: dict[str, Any],
+    key: str | None,
+    request_sha: str | None,
+    noun: str,
 ) -> Row | None:
     """The ``model`` row with ``idempotency_key == key`` and the ``scope`` columns' values.
 
@@ -52,3 +63,26 @@ def replayed(
             [("Idempotency-Key", f"used by {noun} {row.id}")],
         )
     return row
+
+
+def insert_or_replay(
+    state: ServiceState,
+    row: Row,
+    scope: dict[str, Any],
+    noun: str,
+    undo: Callable[[], None],
+) -> tuple[str, bool]:
+    """Commit a new ``row`` and wake the runner; returns (its id, False). When a concurrent
+    request with the same idempotency key committed first (the unique constraint fails),
+    ``undo`` removes what this request prepared and the winner's id is returned, True."""
+    try:
+        with state.db.session() as session:
+            session.add(row)
+    except IntegrityError:
+        undo()
+        replay = replayed(state, type(row), scope, row.idempotency_key, row.request_sha256, noun)
+        if replay is None:
+            raise
+        return replay.id, True
+    state.notify()
+    return row.id, False

@@ -9,9 +9,10 @@ import datetime as dt
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import func, or_, select, update
+from sqlalchemy.engine import CursorResult
 from sqlalchemy.orm import Session
 
 from relight.pipeline.executor import plugin_stages
@@ -118,9 +119,27 @@ def error_dict(detail: str, problems: list[tuple[str, str]] | None = None) -> di
     return {"detail": detail, "problems": [{"where": w, "message": m} for w, m in problems or []]}
 
 
+def _claimed(session: Session, model: type[Job] | type[Render], row_id: str, instance: str) -> bool:
+    """Mark a queued row running on ``instance``; False when another instance took it first."""
+    now = utcnow()
+    values: dict[str, Any] = {
+        "state": "running",
+        "instance": instance,
+        "heartbeat_at": now,
+        "started_at": func.coalesce(model.started_at, now),
+        "attempts": model.attempts + 1,
+        "version": model.version + 1,
+    }
+    if model is Job:
+        values["updated_at"] = now
+    result = session.execute(
+        update(model).where(model.id == row_id, model.state == "queued").values(**values)
+    )
+    return cast(CursorResult[Any], result).rowcount == 1
+
+
 def claim_job(session: Session, instance: str) -> str | None:
     """Take the oldest queued job for this instance; None when there is none."""
-    now = utcnow()
     job_id = session.execute(
         select(Job.id)
         .where(Job.state == "queued", Job.deleted_at.is_(None))
@@ -129,24 +148,12 @@ def claim_job(session: Session, instance: str) -> str | None:
     ).scalar()
     if job_id is None:
         return None
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.state == "queued")
-        .values(
-            state="running",
-            instance=instance,
-            heartbeat_at=now,
-            started_at=func.coalesce(Job.started_at, now),
-            attempts=Job.attempts + 1,
-            version=Job.version + 1,
-            updated_at=now,
-        )
-    )
-    return job_id if result.rowcount == 1 else None
+    return job_id if _claimed(session, Job, job_id, instance) else None
 
 
-def claim_render(session: Session, instance: str, busy_jobs: set[str]) -> str | None:
-    """Take the oldest queued render of a succeeded job that has no render running."""
+def claim_render(session: Session, instance: str, busy_jobs: set[str]) -> tuple[str, str] | None:
+    """Take the oldest queued render of a succeeded job that has no render running:
+    (render id, job id), or None."""
     running = select(Render.job_id).where(Render.state == "running")
     query = (
         select(Render.id, Render.job_id)
@@ -159,20 +166,8 @@ def claim_render(session: Session, instance: str, busy_jobs: set[str]) -> str | 
     for render_id, job_id in session.execute(query).all():
         if job_id in busy_jobs:
             continue
-        result = session.execute(
-            update(Render)
-            .where(Render.id == render_id, Render.state == "queued")
-            .values(
-                state="running",
-                instance=instance,
-                heartbeat_at=utcnow(),
-                started_at=func.coalesce(Render.started_at, utcnow()),
-                attempts=Render.attempts + 1,
-                version=Render.version + 1,
-            )
-        )
-        if result.rowcount == 1:
-            return render_id
+        if _claimed(session, Render, render_id, instance):
+            return render_id, job_id
     return None
 
 

@@ -1,10 +1,11 @@
 """The runner: takes queued jobs and renders from the database and runs them.
 
-Each job runs ``relight.pipeline.workflow.run_bundle`` in a thread of this process; its stages go
-to the shared stage executor (the local :class:`~service.pool.WorkerPool` by default, or a
-:class:`~pipeline.dask_executor.DaskExecutor`). Every stage event is committed to the job's
-row as it happens. A job accepted is never lost: its row is committed before the API
-answers 202, and on start-up every job this instance was running (and every job of an
+Each job runs ``relight.pipeline.workflow.run_bundle`` in a thread of this process; its
+stages go to the shared stage executor (the local
+:class:`~relight.pipeline.worker_pool.WorkerPool` by default, or a
+:class:`~relight.pipeline.dask_executor.DaskExecutor`). Every stage event is committed to
+the job's row as it happens. A job accepted is never lost: its row is committed before the
+API answers 202, and on start-up every job this instance was running (and every job of an
 instance whose heartbeat stopped) is queued again; the content-addressed cache makes its
 completed stages hits. Renders run ``render_run`` on the job's run directory, one at a time
 per job, so every upstream stage (the Pixel Data Array, the shaft hierarchy) is a cache hit.
@@ -19,7 +20,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import select, update
 
@@ -33,10 +34,12 @@ from relight.service import artifacts as artifacts_mod
 from relight.service import jobs as ops
 from relight.service.db import Database, Job, Render, utcnow
 from relight.service.janitor import Janitor
-from relight.service.pool import WorkerPool
 from relight.service.settings import Settings
 
 log = logging.getLogger(__name__)
+
+Row = TypeVar("Row", Job, Render)
+"""A job's or a render's row: both record stage events and progress."""
 
 
 class JobCancelled(StageFailure):
@@ -47,24 +50,21 @@ class JobExecutor:
     """A per-job view of the shared executor: routes progress to the job and lets a cancel
     stop its running tasks and refuse new ones."""
 
-    def __init__(self, base: Any, progress: ProgressFn) -> None:
+    def __init__(self, base: Executor, progress: ProgressFn) -> None:
         self.base = base
-        self.name = getattr(base, "name", "executor")
+        self.name = base.name
         self._progress = progress
         self._lock = threading.Lock()
         self._inner: dict[cf.Future[TaskResult], cf.Future[TaskResult]] = {}
         self.cancelled = threading.Event()
 
-    def submit(self, task: StageTask) -> cf.Future[TaskResult]:
+    def submit(self, task: StageTask, progress: ProgressFn | None = None) -> cf.Future[TaskResult]:
         proxy: cf.Future[TaskResult] = cf.Future()
         proxy.set_running_or_notify_cancel()
         if self.cancelled.is_set():
             proxy.set_exception(JobCancelled(f"stage {task.stage}: job cancelled"))
             return proxy
-        try:
-            inner = self.base.submit(task, progress=self._progress)
-        except TypeError:  # an executor without per-task progress
-            inner = self.base.submit(task)
+        inner = self.base.submit(task, progress=progress or self._progress)
         with self._lock:
             self._inner[proxy] = inner
 
@@ -74,8 +74,8 @@ class JobExecutor:
             try:
                 if done.cancelled():
                     proxy.set_exception(JobCancelled(f"stage {task.stage}: cancelled"))
-                elif done.exception() is not None:
-                    proxy.set_exception(done.exception())
+                elif (error := done.exception()) is not None:
+                    proxy.set_exception(error)
                 else:
                     proxy.set_result(done.result())
             except cf.InvalidStateError:
@@ -84,7 +84,15 @@ class JobExecutor:
         inner.add_done_callback(transfer)
         return proxy
 
-    def cancel(self) -> None:
+    def cancel(self, future: cf.Future[TaskResult]) -> None:
+        """Cancel one task of this job (``future`` as returned by :meth:`submit`)."""
+        with self._lock:
+            inner = self._inner.get(future)
+        if inner is not None:
+            self.base.cancel(inner)
+
+    def cancel_all(self) -> None:
+        """Cancel the job: its running tasks fail with JobCancelled, new ones are refused."""
         self.cancelled.set()
         with self._lock:
             pairs = list(self._inner.items())
@@ -93,19 +101,23 @@ class JobExecutor:
                 proxy.set_exception(JobCancelled("job cancelled"))
             except cf.InvalidStateError:
                 pass
-            if hasattr(self.base, "cancel"):
-                self.base.cancel(inner)
-            else:
-                inner.cancel()
+            self.base.cancel(inner)
 
     def shutdown(self) -> None:
-        pass
+        """The shared executor outlives the job: nothing to shut down."""
+
+
+def _internal_error(exc: Exception) -> dict[str, Any]:
+    """The error of a job or render whose run raised something unexpected."""
+    detail = f"internal error: {type(exc).__name__}: {exc}"
+    return ops.error_dict(detail, [("runner", detail)])
 
 
 def make_stage_executor(settings: Settings) -> Executor:
-    if settings.executor == "local":
-        return WorkerPool(settings.workers, max_crashes=settings.max_worker_crashes)
-    return make_executor(settings.executor)
+    """The service's shared stage executor (``settings.executor``, see make_executor)."""
+    return make_executor(
+        settings.executor, workers=settings.workers, max_crashes=settings.max_worker_crashes
+    )
 
 
 class Runner:
@@ -172,7 +184,7 @@ class Runner:
             job_executor = self._active_jobs.get(job_id)
         if job_executor is None:
             return False
-        job_executor.cancel()
+        job_executor.cancel_all()
         return True
 
     def _job_lock(self, job_id: str) -> threading.Lock:
@@ -200,16 +212,16 @@ class Runner:
                 with self.db.session() as session:
                     job_id = ops.claim_job(session, self.settings.instance)
                 if job_id is not None:
-                    job_executor = JobExecutor(self.executor, self._progress_fn(job_id, Job))
+                    job_executor = self._job_executor(job_id, Job)
                     with self._lock:
                         self._active_jobs[job_id] = job_executor
                     self._jobs.submit(self._run_job, job_id, job_executor)
                     claimed = True
             if free_renders > 0:
                 with self.db.session() as session:
-                    render_id = ops.claim_render(session, self.settings.instance, busy)
-                    job_id = session.get(Render, render_id).job_id if render_id else None
-                if render_id is not None:
+                    claimed_render = ops.claim_render(session, self.settings.instance, busy)
+                if claimed_render is not None:
+                    render_id, job_id = claimed_render
                     with self._lock:
                         self._active_renders[render_id] = job_id
                     self._renders.submit(self._run_render, render_id)
@@ -217,8 +229,14 @@ class Runner:
             if not claimed:
                 return
 
+    def _job_executor(self, row_id: str, model: type[Row]) -> JobExecutor:
+        """The shared executor seen by one job or render (its progress goes to its row)."""
+        if self.executor is None:
+            raise RuntimeError("the runner is not started")
+        return JobExecutor(self.executor, self._progress_fn(row_id, model))
+
     # ---- events ------------------------------------------------------------------------
-    def _event_fn(self, row_id: str, model: type[Job] | type[Render]) -> Any:
+    def _event_fn(self, row_id: str, model: type[Row]) -> Callable[[StageOutcome], None]:
         def on_event(outcome: StageOutcome) -> None:
             with self.db.session() as session:
                 row = session.get(model, row_id)
@@ -229,7 +247,7 @@ class Runner:
 
         return on_event
 
-    def _progress_fn(self, row_id: str, model: type[Job] | type[Render]) -> ProgressFn:
+    def _progress_fn(self, row_id: str, model: type[Row]) -> ProgressFn:
         def on_progress(stage: str, fraction: float, message: str) -> None:
             with self._lock:
                 self._progress.setdefault(row_id, {})[stage] = (float(fraction), str(message))
@@ -257,12 +275,16 @@ class Runner:
         except Exception:
             log.exception("job %s: runner error", job_id)
         finally:
-            with self._lock:
-                self._active_jobs.pop(job_id, None)
-                self._progress.pop(job_id, None)
-            self._wake.set()
-            if self.on_finish is not None:
-                self.on_finish()
+            self._finished(job_id, self._active_jobs)
+
+    def _finished(self, row_id: str, active: dict[str, Any]) -> None:
+        """A job or render thread is done: forget it and look for more work."""
+        with self._lock:
+            active.pop(row_id, None)
+            self._progress.pop(row_id, None)
+        self._wake.set()
+        if self.on_finish is not None:
+            self.on_finish()
 
     def _run_job_locked(self, job_id: str, job_executor: JobExecutor) -> None:
         with self.db.reader() as session:
@@ -271,11 +293,10 @@ class Runner:
                 return
             overrides, cancel_requested = dict(job.params), job.cancel_requested
         if cancel_requested:
-            job_executor.cancel()
+            job_executor.cancel_all()
         folder = ops.job_dir(self.settings, job_id)
         run_dir = folder / "run"
         error = None
-        stages = None
         listing: list[dict[str, Any]] = []
         try:
             result, report = run_bundle(
@@ -301,9 +322,7 @@ class Runner:
             if self._stop.is_set():
                 return  # shutting down: the row stays 'running' and is resumed on start-up
             log.exception("job %s crashed the runner", job_id)
-            state = "failed"
-            detail = f"internal error: {type(exc).__name__}: {exc}"
-            error = ops.error_dict(detail, [("runner", detail)])
+            state, error = "failed", _internal_error(exc)
         with self.db.session() as session:
             job = session.get(Job, job_id)
             if job is None or job.state != "running":
@@ -312,9 +331,7 @@ class Runner:
                 state, error = "cancelled", None
             elif self._stop.is_set():
                 return
-            if stages is None:
-                stages = list(job.stages)
-            ops.finish_job(session, self.settings, job, state, error, stages, listing)
+            ops.finish_job(session, self.settings, job, state, error, list(job.stages), listing)
 
     # ---- renders -----------------------------------------------------------------------
     def _run_render(self, render_id: str) -> None:
@@ -323,12 +340,7 @@ class Runner:
         except Exception:
             log.exception("render %s: runner error", render_id)
         finally:
-            with self._lock:
-                self._active_renders.pop(render_id, None)
-                self._progress.pop(render_id, None)
-            self._wake.set()
-            if self.on_finish is not None:
-                self.on_finish()
+            self._finished(render_id, self._active_renders)
 
     def _run_render_inner(self, render_id: str) -> None:
         with self.db.reader() as session:
@@ -339,7 +351,7 @@ class Runner:
         folder = ops.job_dir(self.settings, job_id)
         run_dir = folder / "run"
         placement = folder / "renders" / render_id / "placement.json"
-        executor = JobExecutor(self.executor, self._progress_fn(render_id, Render))
+        executor = self._job_executor(render_id, Render)
         values: dict[str, Any] = {}
         with self._job_lock(job_id):
             start = time.perf_counter()
@@ -370,9 +382,7 @@ class Runner:
                 if self._stop.is_set():
                     return
                 log.exception("render %s crashed the runner", render_id)
-                state = "failed"
-                detail = f"internal error: {type(exc).__name__}: {exc}"
-                values["error"] = ops.error_dict(detail, [("runner", detail)])
+                state, values["error"] = "failed", _internal_error(exc)
         if self._stop.is_set():
             return
         with self.db.session() as session:

@@ -5,7 +5,8 @@
 
 One uvicorn process per instance: the runner lives in it (several instances may share one
 PostgreSQL database and artifact store; each takes queued jobs).
-``python -m service.server openapi [FILE]`` writes the OpenAPI document (docs/openapi.json).
+``python -m relight.service.server openapi [FILE]`` writes the OpenAPI document
+(docs/openapi.json).
 """
 
 from __future__ import annotations
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             sys.stdout.write(text)
         return 0
-    print("usage: python -m service.server openapi [FILE]", file=sys.stderr)
+    print("usage: python -m relight.service.server openapi [FILE]", file=sys.stderr)
     return 2
 
 

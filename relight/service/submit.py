@@ -13,11 +13,9 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy.exc import IntegrityError
-
-from relight.pipeline import params as params_mod
 from relight.pipeline.bundle import BundleError
 from relight.pipeline.executor import plugin_stages
+from relight.pipeline.params import ParamError, merge, parse_overrides, resolve_params
 from relight.service import idempotency
 from relight.service import jobs as ops
 from relight.service.db import Job
@@ -35,10 +33,9 @@ def resolve_overrides(
 ) -> dict[str, dict[str, Any]]:
     """The overrides of a request, validated against every stage's parameters (422)."""
     try:
-        overrides = params_mod.merge(params, params_mod.parse_overrides(items))
-        specs = plugin_stages(state.settings.plugins)
-        params_mod.stage_params(specs, overrides)
-    except params_mod.ParamError as exc:
+        overrides = merge(params, parse_overrides(items))
+        resolve_params(plugin_stages(state.settings.plugins), overrides)
+    except ParamError as exc:
         raise param_error(exc) from None
     return overrides
 
@@ -115,23 +112,14 @@ def create_job(
         webhook_url=spec.webhook_url,
         webhook_secret=spec.webhook_secret,
     )
-    try:
-        with state.db.session() as session:
-            session.add(job)
-    except IntegrityError:
-        # a concurrent request with the same key won the race: answer with its job
-        shutil.rmtree(folder, ignore_errors=True)
-        replay = find_replay(state, tenant, key, request_sha)
-        if replay is None:
-            raise
-        return replay.id, True
-    state.notify()
-    return job_id, False
+    return idempotency.insert_or_replay(
+        state, job, {"tenant_id": tenant}, "job", lambda: shutil.rmtree(folder, ignore_errors=True)
+    )
 
 
 def restart_overrides(
     state: ServiceState, current: dict[str, dict[str, Any]], body: JobRestart
 ) -> dict[str, dict[str, Any]]:
     given = resolve_overrides(state, body.params, body.set)
-    merged = given if body.replace else params_mod.merge(current, given)
+    merged = given if body.replace else merge(current, given)
     return resolve_overrides(state, merged, [])

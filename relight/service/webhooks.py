@@ -102,7 +102,7 @@ def enqueue(
 def backoff_seconds(attempt: int, base: float, cap: float, rng: random.Random) -> float:
     """Delay before retry number ``attempt`` (1, 2, ...): base * 2^(attempt-1), capped,
     times a jitter in [0.8, 1.2]."""
-    return min(base * 2 ** (attempt - 1), cap) * rng.uniform(0.8, 1.2)
+    return min(base * 2.0 ** (attempt - 1), cap) * rng.uniform(0.8, 1.2)
 
 
 class Deliverer:

@@ -22,35 +22,18 @@ unbiased when j is wholly visible or hidden, a small bias in penumbrae of near p
 
 Row sums and error report
 -------------------------
-The exact row sum, sum_j F_ij, is the cosine-weighted fraction of patch i's hemisphere that
-lands on the front of some patch (1 in a closed scene). With a caster it is measured directly
-(``hemisphere_strata``^2 cosine-weighted rays per patch, binomial error with a Laplace estimate,
-so a closed scene reports about 1/N rather than 0) and combined, by inverse-variance weights,
-with the sum of the pair estimates (whose error comes from the per-sample row totals
-S_ik = sum_j f_ijk); each row is scaled to that combined sum, the far entries absorbing the
-correction (they share the row's points x_k). ``row_stderr`` is the error of that sum;
-``raw_row_sum`` / ``raw_row_stderr`` keep the pair estimates' own, so their agreement can be
-checked (a row more than 4 standard errors off is logged: leaky or overlapping geometry).
-``entry_stderr`` (optional, P x P) is each entry's standard error. All use the i.i.d.
-formula, which overestimates the error of stratified samples: a conservative report. Rows are
-kept <= 1.
+With a caster, each row's exact sum (the hemisphere coverage by patch fronts) is measured and
+combined with the sum of the pair estimates, whose error comes from the per-sample row totals
+S_ik = sum_j f_ijk; the row is scaled to it (:mod:`relight.transport.form_factor_rows`).
+``row_stderr`` is the error of that sum; ``raw_row_sum`` / ``raw_row_stderr`` keep the pair
+estimates' own, so their agreement can be checked. ``entry_stderr`` (optional, P x P) is each
+entry's standard error. All use the i.i.d. formula, which overestimates the error of
+stratified samples: a conservative report. Rows are kept <= 1. The analytic point-to-triangle
+form factor is :mod:`relight.transport.point_to_triangle`.
 
 F is dense float32 (P^2 x 4 bytes: 33 MB at 2,873 patches); above ``max_patches`` this module
 refuses, naming the memory: a hierarchy (clustering / hierarchical radiosity) is not
-implemented.
-
-=======================  =====================================================================
-``triangles``            float (P, 3, 3) metres, one triangle per patch, world frame
-``normals``              optional float (P, 3): orients each triangle (flipped to agree)
-``caster``               RayCaster over exactly these triangles in order, or None (no shadows,
-                         no hemisphere measurement)
-``samples_far``          points per far pair, >= 2, default 4 (a square m^2: jittered m x m
-                         grid; else a Latin hypercube)
-``samples_near``         points per near pair, >= 2, default 64
-``near_factor``          "near" = centre distance < near_factor x the larger patch diameter
-``hemisphere_strata``    m: m x m rays per patch measure its row sum, default 24
-``ray_offset_m``         shadow-ray origins and ends pushed this far off their surfaces, metres
-=======================  =====================================================================
+implemented. The parameters, with their units and defaults, are those of :func:`form_factors`.
 """
 
 from __future__ import annotations
@@ -62,7 +45,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from relight.core.sampling import tangent_frames
+from relight.core.sampling import triangle_strata
+from relight.transport.form_factor_rows import (
+    PairEstimates,
+    cap_rows,
+    hemisphere_hit_fraction,
+    normalise_rows,
+)
+from relight.transport.point_to_triangle import point_to_triangle_with_targets
+from relight.transport.ray_batches import RayQueries
 
 logger = logging.getLogger(__name__)
 
@@ -74,9 +65,6 @@ MIN_AREA_M2 = 1e-12
 
 SAMPLES_PER_CHUNK = 1_000_000
 """Point pairs evaluated (and shadow rays cast) per batch."""
-
-MIN_ROW_STDERR = 1e-4
-"""Floor on either row-sum standard error when the two are weighted against each other."""
 
 PLANE_EPS_M = 1e-9
 """A triangle counts as in front of a patch's plane if a vertex is above it by more than this."""
@@ -137,171 +125,36 @@ def dense_memory_bytes(p: int, entry_stderr: bool = False) -> int:
     return p * p * 4 * (2 if entry_stderr else 1)
 
 
-def _unit_square_strata(n: int, count: int, rng: np.random.Generator):
-    """n stratified points in the unit square, (count, n) each for u1 and u2.
+@dataclass(frozen=True)
+class PatchTriangles:
+    """P patches checked for the form factors.
 
-    A jittered m x m grid when n = m^2, else a Latin hypercube (n strata along each axis,
-    paired by a random permutation per row).
-    """
-    m = math.isqrt(n)
-    if m * m == n:
-        i, j = np.divmod(np.arange(n), m)
-        return (i + rng.random((count, n))) / m, (j + rng.random((count, n))) / m
-    perm = np.argsort(rng.random((count, n)), axis=1)
-    u1 = (np.arange(n) + rng.random((count, n))) / n
-    u2 = (perm + rng.random((count, n))) / n
-    return u1, u2
-
-
-def _triangle_points(triangles: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """n stratified uniform points on each triangle, float64 (M, n, 3).
-
-    Stratified unit-square points mapped by the area-preserving warp
-    p = (1 - sqrt(u1)) v0 + sqrt(u1) (1 - u2) v1 + sqrt(u1) u2 v2.
-    """
-    tri = np.asarray(triangles, dtype=np.float64)
-    u1, u2 = _unit_square_strata(n, tri.shape[0], rng)
-    s = np.sqrt(u1)
-    w = np.stack([1.0 - s, s * (1.0 - u2), s * u2], axis=-1)  # (M, n, 3) barycentrics
-    return np.matmul(w, tri)
-
-
-def stratified_triangle_points(
-    triangles: np.ndarray, m: int, rng: np.random.Generator
-) -> np.ndarray:
-    """m x m stratified uniform points on each triangle (jittered grid, area-preserving warp).
-
-    Parameters
+    Attributes
     ----------
-    triangles : float array (M, 3, 3), metres
-    m : int, strata per side (m*m points)
-    rng : numpy Generator
-
-    Returns
-    -------
-    float64 (M, m*m, 3) points, metres.
+    tri : float64 (P, 3, 3), vertices, metres, world frame
+    unit : float64 (P, 3), unit normals (0 for degenerate patches)
+    area : float64 (P,), m^2
+    degenerate : bool (P,), zero-area (or non-finite-normal) patches
     """
-    return _triangle_points(triangles, m * m, rng)
+
+    tri: np.ndarray
+    unit: np.ndarray
+    area: np.ndarray
+    degenerate: np.ndarray
 
 
-def _edge_term(Ra, Rb, n):
-    """n . unit(Ra x Rb) x angle(Ra, Rb): one edge of Lambert's contour integral.
+@dataclass(frozen=True)
+class CandidatePairs:
+    """Ordered pairs (i, j) that can exchange light, grouped by row i (int64 arrays)."""
 
-    Ra, Rb, n: tuples of three float64 (K,) component arrays. Returns (K,).
-    """
-    cx = Ra[1] * Rb[2] - Ra[2] * Rb[1]
-    cy = Ra[2] * Rb[0] - Ra[0] * Rb[2]
-    cz = Ra[0] * Rb[1] - Ra[1] * Rb[0]
-    length = np.sqrt(cx * cx + cy * cy + cz * cz)
-    angle = np.arctan2(length, Ra[0] * Rb[0] + Ra[1] * Rb[1] + Ra[2] * Rb[2])
-    ok = length > 1e-30
-    return (
-        np.where(ok, (n[0] * cx + n[1] * cy + n[2] * cz) / np.where(ok, length, 1.0), 0.0) * angle
-    )
+    near_i: np.ndarray
+    near_j: np.ndarray
+    far_i: np.ndarray
+    far_j: np.ndarray
 
 
-def _clip_to_hemisphere(R, h):
-    """Triangles clipped to h > 0 (Sutherland-Hodgman), as quads (K, 4, 3) relative vertices.
-
-    R: float64 (K, 3, 3) vertices relative to the points; h: (K, 3) heights above the tangent
-    planes, at least one > 0. A clipped triangle keeps 3 vertices (the 4th repeats the 1st,
-    a zero-length edge) or gets 4.
-    """
-    k = R.shape[0]
-    slots = np.zeros((k, 6, 3))
-    valid = np.zeros((k, 6), bool)
-    inside = h > 0
-    for a in range(3):
-        b = (a + 1) % 3
-        ia, ib = inside[:, a], inside[:, b]
-        dh = h[:, a] - h[:, b]
-        t = np.where(ia != ib, h[:, a] / np.where(dh != 0, dh, 1.0), 0.0)
-        slots[:, 2 * a] = R[:, a]
-        valid[:, 2 * a] = ia
-        slots[:, 2 * a + 1] = R[:, a] + t[:, None] * (R[:, b] - R[:, a])
-        valid[:, 2 * a + 1] = ia != ib
-    # Compact the emitted vertices, in order, into the first slots
-    order = np.argsort(~valid, axis=1, kind="stable")[:, :4]
-    quad = np.take_along_axis(slots, order[:, :, None], axis=1)
-    three = valid.sum(axis=1) == 3
-    quad[three, 3] = quad[three, 0]
-    return quad
-
-
-def _contour(P, n):
-    """Lambert's contour sum over closed polygons P (K, V, 3) seen from the origin. (K,)"""
-    total = np.zeros(P.shape[0])
-    nc = tuple(n[:, c] for c in range(3))
-    for a in range(P.shape[1]):
-        b = (a + 1) % P.shape[1]
-        total += _edge_term(
-            tuple(P[:, a, c] for c in range(3)), tuple(P[:, b, c] for c in range(3)), nc
-        )
-    return total
-
-
-def _point_to_triangle(x, nx, tri, tri_normals, y=None, rng=None):
-    """Point-to-triangle form factor (K,), and visibility targets y (K, 3) inside the
-    part of each triangle above the point's tangent plane (``y`` replaced where needed)."""
-    R = tri - x[:, None, :]
-    h = np.einsum("kvj,kj->kv", R, nx)
-    above = h > 0
-    whole = above.all(axis=1)
-    total = np.where(whole, _contour(R, nx), 0.0)
-    # Triangles crossing the tangent plane: clip them to the hemisphere first
-    cut = np.flatnonzero(~whole & above.any(axis=1))
-    if cut.size:
-        quad = _clip_to_hemisphere(R[cut], h[cut])
-        total[cut] = _contour(quad, nx[cut])
-        if y is not None:
-            # Aim the shadow rays inside the clipped part (fan triangles 012, 023 by area)
-            a1 = 0.5 * np.linalg.norm(
-                np.cross(quad[:, 1] - quad[:, 0], quad[:, 2] - quad[:, 0]), axis=1
-            )
-            a2 = 0.5 * np.linalg.norm(
-                np.cross(quad[:, 2] - quad[:, 0], quad[:, 3] - quad[:, 0]), axis=1
-            )
-            u = rng.random((cut.size, 3))
-            second = u[:, 0] * (a1 + a2) < a2
-            v1 = np.where(second[:, None], quad[:, 2], quad[:, 1])
-            v2 = np.where(second[:, None], quad[:, 3], quad[:, 2])
-            s = np.sqrt(u[:, 1:2])
-            y = y.copy()
-            y[cut] = x[cut] + (1 - s) * quad[:, 0] + s * (1 - u[:, 2:]) * v1 + s * u[:, 2:] * v2
-    # One-sided: a point behind the triangle's plane sees its back
-    facing = -np.einsum("kj,kj->k", R[:, 0], tri_normals) > 0
-    f = np.where(facing, np.minimum(np.abs(total) / (2.0 * math.pi), 1.0), 0.0)
-    return f, y
-
-
-def point_to_triangle_form_factor(
-    points: np.ndarray, normals: np.ndarray, triangles: np.ndarray, triangle_normals: np.ndarray
-) -> np.ndarray:
-    """Unoccluded form factor from differential areas to triangles (Lambert's formula).
-
-    F = |sum_edges n . unit(R_a x R_b) angle(R_a, R_b)| / (2 pi) over the triangle clipped
-    to the half-space above the point's tangent plane (the clip edge included); 0 when the
-    point is behind the triangle's plane (one-sided patches).
-
-    Parameters
-    ----------
-    points : float (K, 3) metres; normals : float (K, 3) unit normals at the points
-    triangles : float (K, 3, 3) metres; triangle_normals : float (K, 3) their unit normals
-
-    Returns
-    -------
-    float64 (K,) in [0, 1].
-    """
-    f, _ = _point_to_triangle(
-        np.asarray(points, dtype=np.float64),
-        np.asarray(normals, dtype=np.float64),
-        np.asarray(triangles, dtype=np.float64),
-        np.asarray(triangle_normals, dtype=np.float64),
-    )
-    return f
-
-
-def _validate(triangles, normals, max_patches, samples_far, samples_near):
+def _check_triangles(triangles: np.ndarray, max_patches: int) -> np.ndarray:
+    """The triangles float64 (P, 3, 3), checked for shape, size and finite vertices."""
     tri = np.asarray(triangles, dtype=np.float64)
     if tri.ndim != 3 or tri.shape[1:] != (3, 3):
         raise FormFactorError(f"triangles must have shape (P, 3, 3), got {tri.shape}")
@@ -317,11 +170,20 @@ def _validate(triangles, normals, max_patches, samples_far, samples_near):
     bad = ~np.isfinite(tri).all(axis=(1, 2))
     if bad.any():
         raise FormFactorError(f"triangle of patch {int(np.argmax(bad))} has NaN or inf vertices")
+    return tri
+
+
+def _check_samples(samples_far: int, samples_near: int) -> None:
     for name, s in (("samples_far", samples_far), ("samples_near", samples_near)):
         if int(s) != s or s < 2:
             raise FormFactorError(
                 f"{name} must be an integer >= 2 (so that the error can be estimated), got {s}"
             )
+
+
+def _patch_triangles(tri: np.ndarray, normals: np.ndarray | None) -> PatchTriangles:
+    """Unit normals (flipped to agree with ``normals``), areas and degenerate patches."""
+    p = tri.shape[0]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     twice_area = np.linalg.norm(cross, axis=1)
     area = 0.5 * twice_area
@@ -342,16 +204,33 @@ def _validate(triangles, normals, max_patches, samples_far, samples_near):
             int(degenerate.sum()),
             int(np.argmax(degenerate)),
         )
-    return tri, unit, area, degenerate
+    return PatchTriangles(tri, unit, area, degenerate)
 
 
-def _candidate_pairs(tri, unit, degenerate, near_factor):
+def _check_options(
+    p: int, caster: RayQueries | None, near_factor: float, ray_offset_m: float, strata: int
+) -> None:
+    """The scalar options, and a caster over exactly the P patch triangles."""
+    for name, value in (("near_factor", near_factor), ("ray_offset_m", ray_offset_m)):
+        if not (math.isfinite(value) and value > 0):
+            raise FormFactorError(f"{name} must be positive and finite, got {value}")
+    if int(strata) != strata or strata < 1:
+        raise FormFactorError(f"hemisphere_strata must be an integer >= 1, got {strata}")
+    faces = getattr(caster, "faces", None)
+    if caster is not None and (faces is None or len(faces) != p):
+        raise FormFactorError(
+            f"caster must be a RayCaster over the {p} patch triangles in order (prim_id = "
+            f"patch index), got {caster!r}"
+        )
+
+
+def _candidate_pairs(patches: PatchTriangles, near_factor: float) -> CandidatePairs:
     """Ordered pairs (i, j) that can exchange light, split into near and far.
 
     Culls i == j, degenerate patches and pairs where j lies wholly behind i's plane or i
-    wholly behind j's (coplanar patches included). Returns int64 arrays near_i, near_j,
-    far_i, far_j, grouped by row i.
+    wholly behind j's (coplanar patches included).
     """
+    tri, unit = patches.tri, patches.unit
     p = tri.shape[0]
     centers = tri.mean(axis=1)
     edges = tri - np.roll(tri, 1, axis=1)
@@ -371,26 +250,34 @@ def _candidate_pairs(tri, unit, degenerate, near_factor):
         near[rows] = d2 < reach**2
     ok = front & front.T
     del front
-    ok[degenerate] = False
-    ok[:, degenerate] = False
+    ok[patches.degenerate] = False
+    ok[:, patches.degenerate] = False
     np.fill_diagonal(ok, False)
     near_i, near_j = np.nonzero(ok & near)
     far_i, far_j = np.nonzero(ok & ~near)
-    return near_i, near_j, far_i, far_j
+    return CandidatePairs(near_i, near_j, far_i, far_j)
 
 
-def _evaluate_pairs(ii, jj, X, n, tri, unit, area, caster, ray_offset_m, rng, analytic):
-    """f (M, n) for pairs (ii, jj): an estimate of F_ij per point x_k, times visibility.
+def _pair_kernel(
+    jj: np.ndarray,
+    x: np.ndarray,
+    nx: np.ndarray,
+    ny: np.ndarray,
+    patches: PatchTriangles,
+    rng: np.random.Generator,
+    analytic: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unoccluded estimates f (M, n) of F_ij per point x_k (M, n, 3), and their targets y_k.
 
+    ``jj`` (M,): the patches j; ``nx``, ``ny`` (M, 3): the unit normals of i and j.
     ``analytic``: the point-to-triangle form factor at x_k (near pairs); else the
     point-to-point kernel between x_k and a stratified y_k on j (far pairs).
     """
-    M = ii.shape[0]
-    x = X[ii]  # (M, n, 3)
-    nx, ny = unit[ii], unit[jj]  # (M, 3)
-    y = _triangle_points(tri[jj], n, rng)  # (M, n, 3)
+    M, n = x.shape[:2]
+    tri = patches.tri
+    y = triangle_strata(tri[jj], n, rng)  # (M, n, 3)
     if analytic:
-        f, y = _point_to_triangle(
+        f, y = point_to_triangle_with_targets(
             x.reshape(-1, 3),
             np.repeat(nx, n, axis=0),
             np.repeat(tri[jj], n, axis=0),
@@ -398,82 +285,125 @@ def _evaluate_pairs(ii, jj, X, n, tri, unit, area, caster, ray_offset_m, rng, an
             y.reshape(-1, 3),
             rng,
         )
-        f, y = f.reshape(M, n), y.reshape(M, n, 3)
-    else:
-        # Point-to-point kernel cos cos / (pi r^2) A_j, broadcast over the n samples
-        d = y - x
-        r2 = np.einsum("mkc,mkc->mk", d, d)
-        cx = np.maximum(np.einsum("mkc,mc->mk", d, nx), 0.0)
-        cy = np.maximum(-np.einsum("mkc,mc->mk", d, ny), 0.0)
-        f = cx * cy * (area[jj] / math.pi)[:, None] / np.maximum(r2, 1e-300) ** 2
+        return f.reshape(M, n), y.reshape(M, n, 3)
+    # Point-to-point kernel cos cos / (pi r^2) A_j, broadcast over the n samples
+    d = y - x
+    r2 = np.einsum("mkc,mkc->mk", d, d)
+    cx = np.maximum(np.einsum("mkc,mc->mk", d, nx), 0.0)
+    cy = np.maximum(-np.einsum("mkc,mc->mk", d, ny), 0.0)
+    f = cx * cy * (patches.area[jj] / math.pi)[:, None] / np.maximum(r2, 1e-300) ** 2
+    return f, y
+
+
+def _shadow(
+    f: np.ndarray,
+    x: np.ndarray,
+    y: np.ndarray,
+    nx: np.ndarray,
+    ny: np.ndarray,
+    caster: RayQueries,
+    ray_offset_m: float,
+) -> int:
+    """Zero the estimates f (M, n) whose segment x_k -> y_k is blocked; the rays cast."""
+    # Trace shadow rays from x_k to y_k, both pushed off their surfaces
+    pi, ki = np.nonzero(f > 0)
+    if not pi.size:
+        return 0
+    o = x[pi, ki] + ray_offset_m * nx[pi]
+    d = y[pi, ki] + ray_offset_m * ny[pi] - o
+    dist = np.sqrt(np.einsum("ij,ij->i", d, d))
+    blocked = caster.occluded(o, d, 0.0, np.maximum(dist - ray_offset_m, 0.0))
+    f[pi[blocked], ki[blocked]] = 0.0
+    return int(pi.size)
+
+
+@dataclass(frozen=True)
+class _Sampling:
+    """How the pairs are sampled: points per far / near pair, shadows, random source."""
+
+    samples_far: int
+    samples_near: int
+    caster: RayQueries | None
+    ray_offset_m: float
+    entry_stderr: bool
+    rng: np.random.Generator
+
+
+def _estimate_pairs(
+    patches: PatchTriangles, pairs: CandidatePairs, how: _Sampling
+) -> PairEstimates:
+    """Monte Carlo estimates of every candidate pair, visibility included, and row sums."""
+    p = patches.tri.shape[0]
+    F = np.zeros((p, p), np.float32)
+    err = np.zeros((p, p), np.float32) if how.entry_stderr else None
+    part_sum = np.zeros((2, p))  # far, near parts of each row
+    row_var = np.zeros(p)
     rays = 0
-    if caster is not None:
-        # Trace shadow rays from x_k to y_k, both pushed off their surfaces
-        pi, ki = np.nonzero(f > 0)
-        if pi.size:
-            o = x[pi, ki] + ray_offset_m * nx[pi]
-            d = y[pi, ki] + ray_offset_m * ny[pi] - o
-            dist = np.sqrt(np.einsum("ij,ij->i", d, d))
-            blocked = caster.occluded(o, d, 0.0, np.maximum(dist - ray_offset_m, 0.0))
-            f[pi[blocked], ki[blocked]] = 0.0
-            rays = int(pi.size)
-    return f, rays
-
-
-def hemisphere_hit_fraction(
-    tri: np.ndarray,
-    unit: np.ndarray,
-    degenerate: np.ndarray,
-    caster,
-    rng: np.random.Generator,
-    m: int = 16,
-    ray_offset_m: float = 1e-4,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Fraction of each patch's cosine-weighted hemisphere that lands on a patch's front.
-
-    This is the exact row sum of F (sum_j F_ij = 1/A_i int int cos/pi V_front dw dA), measured
-    with m x m stratified points on the patch, each paired (in shuffled order) with one of
-    m x m stratified cosine-weighted directions (Malley's method), cast by ``intersect``.
-
-    Returns
-    -------
-    H : float64 (P,) in [0, 1]; 0 for degenerate patches.
-    stderr : float64 (P,), binomial standard error with the Laplace estimate
-        (hits + 1) / (N + 2), so a closed scene reports about 1/N rather than 0.
-    """
-    p = tri.shape[0]
-    n = m * m
-    x = stratified_triangle_points(tri, m, rng)  # (P, n, 3)
-    u1, u2 = _unit_square_strata(n, p, rng)
-    order = np.argsort(rng.random((p, n)), axis=1)
-    u1, u2 = np.take_along_axis(u1, order, 1), np.take_along_axis(u2, order, 1)
-    r, phi = np.sqrt(u1), 2.0 * math.pi * u2
-    t1, t2 = tangent_frames(unit)
-    d = (
-        (r * np.cos(phi))[..., None] * t1[:, None]
-        + (r * np.sin(phi))[..., None] * t2[:, None]
-        + np.sqrt(np.maximum(1.0 - u1, 0.0))[..., None] * unit[:, None]
+    parts = (
+        (pairs.far_i, pairs.far_j, how.samples_far),
+        (pairs.near_i, pairs.near_j, how.samples_near),
     )
-    live = np.flatnonzero(~degenerate)
-    o = (x[live] + ray_offset_m * unit[live, None]).reshape(-1, 3)
-    d = d[live].reshape(-1, 3)
-    hits = caster.intersect(o, d)
-    j = hits.prim_id
-    front = j >= 0
-    front[front] = (np.einsum("ij,ij->i", d[front], unit[j[front]]) < 0) & ~degenerate[j[front]]
-    count = np.zeros(p)
-    count[live] = front.reshape(live.size, n).sum(axis=1)
-    H = count / n
-    laplace = (count + 1.0) / (n + 2.0)
-    stderr = np.sqrt(laplace * (1.0 - laplace) / n)
-    H[degenerate] = 0.0
-    stderr[degenerate] = 0.0
-    return H, stderr
+    for part, (ii_all, jj_all, n) in enumerate(parts):
+        # One stratified set of points x_k per patch, shared by all pairs of its row
+        X = triangle_strata(patches.tri, n, how.rng)
+        S = np.zeros((p, n))  # per-sample row totals
+        step = max(1, SAMPLES_PER_CHUNK // n)
+        for s in range(0, ii_all.shape[0], step):
+            ii, jj = ii_all[s : s + step], jj_all[s : s + step]
+            x = X[ii]  # (M, n, 3)
+            nx, ny = patches.unit[ii], patches.unit[jj]  # (M, 3)
+            f, y = _pair_kernel(jj, x, nx, ny, patches, how.rng, analytic=part == 1)
+            if how.caster is not None:
+                rays += _shadow(f, x, y, nx, ny, how.caster, how.ray_offset_m)
+            F[ii, jj] = f.mean(axis=1)
+            if err is not None:
+                err[ii, jj] = f.std(axis=1, ddof=1) / math.sqrt(n)
+            np.add.at(S, ii, f)
+        part_sum[part] = S.mean(axis=1)
+        row_var += S.var(axis=1, ddof=1) / n
+    return PairEstimates(
+        F=F,
+        entry_stderr=err,
+        part_sum=part_sum,
+        raw_row_sum=part_sum.sum(axis=0),
+        raw_row_stderr=np.sqrt(row_var),
+        far_i=pairs.far_i,
+        far_j=pairs.far_j,
+        rays=rays,
+    )
+
+
+def _row_sums(
+    est: PairEstimates,
+    patches: PatchTriangles,
+    how: _Sampling,
+    strata: int,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Each row's sum and its standard error (P,), and all the rays cast.
+
+    Without a caster, the pair sums. With one, measure each row's exact sum, the hemisphere
+    coverage by patch fronts; combine it with the pair sum (inverse-variance weights) and
+    scale the rows of ``est.F`` to that.
+    """
+    if how.caster is None:
+        return est.raw_row_sum, est.raw_row_stderr, est.rays
+    H, H_stderr = hemisphere_hit_fraction(
+        patches.tri,
+        patches.unit,
+        patches.degenerate,
+        how.caster,
+        how.rng,
+        strata,
+        how.ray_offset_m,
+    )
+    rays = est.rays + int((~patches.degenerate).sum()) * strata**2
+    row_sum, row_stderr = normalise_rows(est, H, H_stderr, patches.degenerate)
+    return row_sum, row_stderr, rays
 
 
 def form_factors(
     triangles: np.ndarray,
-    caster=None,
+    caster: RayQueries | None = None,
     *,
     rng: np.random.Generator,
     normals: np.ndarray | None = None,
@@ -493,29 +423,19 @@ def form_factors(
         Vertex coordinates of each patch, metres, world frame; the normal is
         (v1 - v0) x (v2 - v0) unless ``normals`` says otherwise.
     caster : RayCaster or None
-        :class:`relight.transport.raycast.RayCaster` built over exactly these triangles, in this
-        order
-        (``prim_id`` j is patch j); None: no occlusion and no row normalisation.
-    rng : numpy Generator
-        Source of the stratified sample positions.
+        :class:`relight.transport.raycast.RayCaster` built over exactly these triangles, in
+        this order (``prim_id`` j is patch j); None: no occlusion and no row normalisation.
+    rng : numpy Generator, the source of the stratified sample positions
     normals : optional float array (P, 3)
         Patch normals; each triangle's orientation is flipped to agree with them.
-    samples_far, samples_near : int >= 2 (squares m^2 give jittered grids)
-        Points per ordered pair for far and near pairs.
-    near_factor : float
-        A pair is near when its centre distance < near_factor x the larger patch diameter.
-    hemisphere_strata : int
-        m: m x m cosine-weighted rays per patch measure its row sum (with a caster).
-    ray_offset_m : float
-        Shadow rays start and end this far (metres) off their patches.
-    entry_stderr : bool
-        Also return the standard error of every entry (another P^2 float32).
-    max_patches : int
-        Refuse above this many patches (dense memory).
-
-    Returns
-    -------
-    FormFactors
+    samples_far, samples_near : int >= 2, points per ordered far / near pair (squares m^2
+        give jittered grids, other counts Latin hypercubes)
+    near_factor : a pair is near when its centre distance < near_factor x the larger
+        patch diameter
+    hemisphere_strata : m: m x m cosine-weighted rays per patch measure its row sum
+    ray_offset_m : shadow rays start and end this far (metres) off their patches
+    entry_stderr : also return the standard error of every entry (another P^2 float32)
+    max_patches : refuse above this many patches (dense memory)
 
     Raises
     ------
@@ -524,116 +444,38 @@ def form_factors(
         ``ray_offset_m``, P > ``max_patches``, a caster over other triangles.
     """
     t0 = time.perf_counter()
-    tri, unit, area, degenerate = _validate(
-        triangles, normals, max_patches, samples_far, samples_near
-    )
+    tri = _check_triangles(triangles, max_patches)
+    _check_samples(samples_far, samples_near)
+    patches = _patch_triangles(tri, normals)
     p = tri.shape[0]
-    for name, value in (("near_factor", near_factor), ("ray_offset_m", ray_offset_m)):
-        if not (math.isfinite(value) and value > 0):
-            raise FormFactorError(f"{name} must be positive and finite, got {value}")
-    if int(hemisphere_strata) != hemisphere_strata or hemisphere_strata < 1:
-        raise FormFactorError(f"hemisphere_strata must be an integer >= 1, got {hemisphere_strata}")
-    faces = getattr(caster, "faces", None)
-    if caster is not None and (faces is None or len(faces) != p):
-        raise FormFactorError(
-            f"caster must be a RayCaster over the {p} patch triangles in order (prim_id = "
-            f"patch index), got {caster!r}"
-        )
-    near_i, near_j, far_i, far_j = _candidate_pairs(tri, unit, degenerate, near_factor)
-
-    F = np.zeros((p, p), np.float32)
-    err = np.zeros((p, p), np.float32) if entry_stderr else None
-    part_sum = np.zeros((2, p))  # far, near parts of each row
-    row_var = np.zeros(p)
-    rays = 0
-    pairs = ((far_i, far_j, samples_far), (near_i, near_j, samples_near))
-    for part, (ii_all, jj_all, n) in enumerate(pairs):
-        # One stratified set of points x_k per patch, shared by all pairs of its row
-        X = _triangle_points(tri, n, rng)
-        S = np.zeros((p, n))  # per-sample row totals
-        step = max(1, SAMPLES_PER_CHUNK // n)
-        for s in range(0, ii_all.shape[0], step):
-            ii, jj = ii_all[s : s + step], jj_all[s : s + step]
-            f, r = _evaluate_pairs(
-                ii, jj, X, n, tri, unit, area, caster, ray_offset_m, rng, analytic=part == 1
-            )
-            rays += r
-            F[ii, jj] = f.mean(axis=1)
-            if err is not None:
-                err[ii, jj] = f.std(axis=1, ddof=1) / math.sqrt(n)
-            np.add.at(S, ii, f)
-        part_sum[part] = S.mean(axis=1)
-        row_var += S.var(axis=1, ddof=1) / n
-    raw_row_sum = part_sum.sum(axis=0)
-    raw_row_stderr = np.sqrt(row_var)
-
-    if caster is not None:
-        # Measure each row's exact sum: the hemisphere coverage by patch fronts
-        H, H_stderr = hemisphere_hit_fraction(
-            tri, unit, degenerate, caster, rng, hemisphere_strata, ray_offset_m
-        )
-        rays += int((~degenerate).sum()) * hemisphere_strata**2
-        # Combine it with the pair sum (inverse-variance weights) and normalise rows to that
-        var_raw = np.maximum(raw_row_stderr**2, MIN_ROW_STDERR**2)
-        var_H = np.maximum(H_stderr**2, MIN_ROW_STDERR**2)
-        T = (raw_row_sum / var_raw + H / var_H) / (1.0 / var_raw + 1.0 / var_H)
-        T = np.where(degenerate, 0.0, T)
-        far_sum, near_sum = part_sum
-        # The far entries share their points x_k, so they absorb the error of the row
-        # (where the far part can: else the whole row is scaled)
-        s_far = np.divide(T - near_sum, far_sum, out=np.zeros(p), where=far_sum > 0)
-        by_far = (far_sum > 0) & (s_far >= 0.5) & (s_far <= 2.0)
-        s_all = np.divide(T, raw_row_sum, out=np.zeros(p), where=raw_row_sum > 0)
-        sel = by_far[far_i]
-        fi, fj = far_i[sel], far_j[sel]
-        F[fi, fj] *= s_far[fi].astype(np.float32)
-        F[~by_far] *= s_all[~by_far, None].astype(np.float32)
-        if err is not None:
-            err[fi, fj] *= s_far[fi].astype(np.float32)
-            err[~by_far] *= s_all[~by_far, None].astype(np.float32)
-        row_sum = T
-        row_stderr = np.where(degenerate, 0.0, np.sqrt(1.0 / (1.0 / var_raw + 1.0 / var_H)))
-        # Flag rows whose pair estimates disagree with the measured coverage
-        z = np.abs(raw_row_sum - H) / np.maximum(np.hypot(raw_row_stderr, H_stderr), 1e-12)
-        if (z > 4).any():
-            worst = int(np.argmax(z))
-            logger.warning(
-                "%d rows: pair sum and hemisphere coverage differ by > 4 standard errors; "
-                "worst patch %d: %.4f vs %.4f (leaky or overlapping geometry?)",
-                int((z > 4).sum()),
-                worst,
-                raw_row_sum[worst],
-                H[worst],
-            )
-    else:
-        row_sum, row_stderr = raw_row_sum, raw_row_stderr
-        by_far = np.zeros(p, bool)
-
+    _check_options(p, caster, near_factor, ray_offset_m, hemisphere_strata)
+    pairs = _candidate_pairs(patches, near_factor)
+    how = _Sampling(samples_far, samples_near, caster, ray_offset_m, entry_stderr, rng)
+    est = _estimate_pairs(patches, pairs, how)
+    row_sum, row_stderr, rays = _row_sums(est, patches, how, hemisphere_strata)
     # Keep every row <= 1 (noise in visibility)
-    over = F.sum(axis=1, dtype=np.float64) > 1.0
-    if over.any():
-        F[over] /= F[over].sum(axis=1, dtype=np.float64, keepdims=True).astype(np.float32)
-        row_sum = np.minimum(row_sum, 1.0)
+    row_sum = cap_rows(est.F, row_sum)
     seconds = time.perf_counter() - t0
+    near, far = int(pairs.near_i.shape[0]), int(pairs.far_i.shape[0])
     logger.info(
         "form factors: P=%d, %d near + %d far pairs, %d rays, %.1f s, max row stderr %.2e",
         p,
-        near_i.shape[0],
-        far_i.shape[0],
+        near,
+        far,
         rays,
         seconds,
         row_stderr.max(),
     )
     return FormFactors(
-        F=F,
+        F=est.F,
         row_sum=row_sum,
         row_stderr=row_stderr,
-        raw_row_sum=raw_row_sum,
-        raw_row_stderr=raw_row_stderr,
-        entry_stderr=err,
-        degenerate=degenerate,
-        near_pairs=int(near_i.shape[0]),
-        far_pairs=int(far_i.shape[0]),
+        raw_row_sum=est.raw_row_sum,
+        raw_row_stderr=est.raw_row_stderr,
+        entry_stderr=est.entry_stderr,
+        degenerate=patches.degenerate,
+        near_pairs=near,
+        far_pairs=far,
         rays=rays,
         memory_bytes=dense_memory_bytes(p, entry_stderr),
         seconds=seconds,

@@ -16,7 +16,9 @@ and its final gathering interpolates radiosity at patch vertices. This module ma
   across a crease between two polygons;
 * zero-area patches (from zero-area input triangles) are dropped and counted.
 
-Every patch triangle keeps the orientation of the triangle it came from.
+Every patch triangle keeps the orientation of the triangle it came from. The patches are a
+:class:`relight.core.artifacts.patches.Patches` (saved and loaded there); patch values are
+carried to their vertices and interpolated by :mod:`relight.transport.patch_interpolation`.
 
 ==================  =========================================================
 ``target_size_m``   longest allowed patch edge, metres (> 0)
@@ -26,15 +28,11 @@ Every patch triangle keeps the orientation of the triangle it came from.
 
 from __future__ import annotations
 
-import json
 import logging
-import math
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-import scipy.sparse
 
+from relight.core.artifacts.patches import PatchError, Patches
 from relight.core.mesh_io import PolygonMesh
 
 logger = logging.getLogger(__name__)
@@ -50,77 +48,6 @@ ZERO_AREA_REL = 1e-12
 
 EDGE_SLACK = 1e-9
 """Relative slack on ``target_size_m`` so an edge of exactly k x target splits into k."""
-
-FORMAT = "relight-patches/1"
-ARRAYS = (
-    "vertices",
-    "triangles",
-    "centers",
-    "normals",
-    "areas",
-    "polygon",
-    "vertex_polygon",
-    "source_face",
-)
-
-
-class PatchError(ValueError):
-    """Bad input to patch meshing, or an unreadable patch directory (says what and where)."""
-
-
-@dataclass(frozen=True)
-class Patches:
-    """Radiosity patches: triangles over vertices that no two polygons share.
-
-    Attributes
-    ----------
-    vertices : float64 (P_v, 3), world metres
-    triangles : int64 (P, 3), indices into ``vertices``; one patch per triangle
-    centers : float64 (P, 3), centroids, metres
-    normals : float64 (P, 3), unit, oriented like the source faces
-    areas : float64 (P,), m^2, all > 0
-    polygon : int64 (P,), index into ``polygon_names``
-    polygon_names : tuple of str
-    vertex_polygon : int64 (P_v,), the polygon each vertex belongs to
-    source_face : int64 (P,), index of the input mesh face each patch was cut from
-    target_size_m : float, the target edge length used
-    dropped_zero_area : int, zero-area patches dropped
-    nonconforming_polygons : tuple of str, polygons meshed with per-triangle grids
-        (T-junctions possible where their triangles meet)
-    """
-
-    vertices: np.ndarray
-    triangles: np.ndarray
-    centers: np.ndarray
-    normals: np.ndarray
-    areas: np.ndarray
-    polygon: np.ndarray
-    polygon_names: tuple[str, ...]
-    vertex_polygon: np.ndarray
-    source_face: np.ndarray = field(default=None)  # type: ignore[assignment]
-    target_size_m: float = math.nan
-    dropped_zero_area: int = 0
-    nonconforming_polygons: tuple[str, ...] = ()
-
-    def __len__(self) -> int:
-        return int(self.triangles.shape[0])
-
-    def vertex_adjacency(self) -> scipy.sparse.csr_matrix:
-        """Area weights from patches to vertices: (P_v, P) CSR, each non-empty row sums to 1.
-
-        ``W[v, p] = A_p / sum(A_q for patches q touching v)`` for the patches ``p``
-        touching vertex ``v``, so ``W @ patch_values`` averages patch values at vertices.
-        """
-        n_patches = len(self)
-        rows = np.asarray(self.triangles).ravel()
-        cols = np.repeat(np.arange(n_patches), 3)
-        weights = np.repeat(np.asarray(self.areas, dtype=np.float64), 3)
-        w = scipy.sparse.csr_matrix(
-            (weights, (rows, cols)), shape=(self.vertices.shape[0], n_patches)
-        )
-        total = np.asarray(w.sum(axis=1)).ravel()
-        scale = np.divide(1.0, total, out=np.zeros_like(total), where=total > 0)
-        return scipy.sparse.diags(scale) @ w
 
 
 def _grid_template(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -187,6 +114,53 @@ def _cut_triangles(
     return points, inverse.ravel()[np.concatenate(tris)], np.concatenate(source)
 
 
+def _grid_sizes(mesh: PolygonMesh, target_size_m: float) -> tuple[np.ndarray, list[str]]:
+    """Grid size n (F,) of every face, and the polygons meshed with per-triangle grids.
+
+    ``n = ceil(longest edge / target)`` per face; one ``n`` (the largest) per polygon where
+    that costs at most :data:`NONCONFORMING_RATIO` times the patches.
+    """
+    tri = mesh.vertices[mesh.faces]
+    edges = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)  # (F, 3)
+    n_face = np.maximum(1, np.ceil(edges.max(axis=1) / target_size_m - EDGE_SLACK)).astype(np.int64)
+    # Choose one grid size per polygon where that costs few extra patches
+    n_used = n_face.copy()
+    nonconforming = []
+    for k, name in enumerate(mesh.polygon_names):
+        sel = mesh.face_polygon == k
+        if not sel.any():
+            continue
+        n_max = n_face[sel].max()
+        if sel.sum() * n_max**2 <= NONCONFORMING_RATIO * (n_face[sel] ** 2).sum():
+            n_used[sel] = n_max
+        else:
+            nonconforming.append(name)
+    return n_used, nonconforming
+
+
+def _cut_polygon(
+    mesh: PolygonMesh, which: np.ndarray, n_used: np.ndarray, area_eps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Cut the faces ``which`` of one polygon on its own vertices (merged by position).
+
+    Returns the polygon's vertices (m, 3), its non-zero-area triangles (k, 3) as indices into
+    them, the mesh face (k,) each was cut from, and the number of zero-area patches dropped.
+    """
+    used, local = np.unique(mesh.faces[which], return_inverse=True)
+    pos, merged = np.unique(mesh.vertices[used], axis=0, return_inverse=True)
+    faces_k = merged.ravel()[local.reshape(-1, 3)]
+    points, tris, src = _cut_triangles(pos, faces_k, n_used[which])
+    corners = points[tris]
+    area = 0.5 * np.linalg.norm(
+        np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1
+    )
+    good = area > area_eps
+    tris, src = tris[good], src[good]
+    # Drop the vertices only zero-area patches used
+    keep, inverse = np.unique(tris.ravel(), return_inverse=True)
+    return points[keep], inverse.reshape(-1, 3), which[src], int((~good).sum())
+
+
 def make_patches(
     mesh: PolygonMesh, target_size_m: float, max_patches: int = DEFAULT_MAX_PATCHES
 ) -> Patches:
@@ -200,30 +174,15 @@ def make_patches(
     """
     if not (np.isfinite(target_size_m) and target_size_m > 0):
         raise PatchError(f"target_size_m must be a positive length in metres, got {target_size_m}")
-    tri = mesh.vertices[mesh.faces]
-    edges = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)  # (F, 3)
-    n_face = np.maximum(1, np.ceil(edges.max(axis=1) / target_size_m - EDGE_SLACK)).astype(np.int64)
-    diagonal = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) if len(mesh.vertices) else 0.0
-    area_eps = ZERO_AREA_REL * diagonal**2
-
-    # Choose one grid size per polygon where that costs few extra patches
-    n_used = n_face.copy()
-    nonconforming = []
-    for k, name in enumerate(mesh.polygon_names):
-        sel = mesh.face_polygon == k
-        if not sel.any():
-            continue
-        n_max = n_face[sel].max()
-        if sel.sum() * n_max**2 <= NONCONFORMING_RATIO * (n_face[sel] ** 2).sum():
-            n_used[sel] = n_max
-        else:
-            nonconforming.append(name)
+    n_used, nonconforming = _grid_sizes(mesh, target_size_m)
     total = int((n_used**2).sum())
     if total > max_patches:
         raise PatchError(
             f"{total} patches at target_size_m={target_size_m} exceed max_patches={max_patches};"
             " choose a larger target size"
         )
+    diagonal = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0))) if len(mesh.vertices) else 0.0
+    area_eps = ZERO_AREA_REL * diagonal**2
 
     # Cut each polygon on its own vertices (merged by position within the polygon)
     out_v, out_t, out_src, out_poly, out_vpoly = [], [], [], [], []
@@ -233,25 +192,14 @@ def make_patches(
         which = np.flatnonzero(mesh.face_polygon == k)
         if len(which) == 0:
             continue
-        used, local = np.unique(mesh.faces[which], return_inverse=True)
-        pos, merged = np.unique(mesh.vertices[used], axis=0, return_inverse=True)
-        faces_k = merged.ravel()[local.reshape(-1, 3)]
-        points, tris, src = _cut_triangles(pos, faces_k, n_used[which])
-        corners = points[tris]
-        area = 0.5 * np.linalg.norm(
-            np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=1
-        )
-        good = area > area_eps
-        dropped += int((~good).sum())
-        tris, src = tris[good], src[good]
-        # Drop the vertices only zero-area patches used
-        keep, inverse = np.unique(tris.ravel(), return_inverse=True)
-        out_v.append(points[keep])
-        out_t.append(inverse.reshape(-1, 3) + base)
-        out_src.append(which[src])
+        points, tris, src, dropped_k = _cut_polygon(mesh, which, n_used, area_eps)
+        dropped += dropped_k
+        out_v.append(points)
+        out_t.append(tris + base)
+        out_src.append(src)
         out_poly.append(np.full(len(tris), k))
-        out_vpoly.append(np.full(len(keep), k))
-        base += len(keep)
+        out_vpoly.append(np.full(len(points), k))
+        base += len(points)
     if dropped:
         logger.warning("dropped %d zero-area patches", dropped)
 
@@ -275,118 +223,4 @@ def make_patches(
         target_size_m=float(target_size_m),
         dropped_zero_area=dropped,
         nonconforming_polygons=tuple(nonconforming),
-    )
-
-
-def vertex_radiosity(patches: Patches, patch_values: np.ndarray) -> np.ndarray:
-    """Area-weighted average of patch values at each vertex (for final-gathering interpolation).
-
-    Parameters
-    ----------
-    patch_values : float array (P,) or (P, C), e.g. radiosity per RGB channel
-
-    Returns
-    -------
-    float64 array (P_v,) or (P_v, C); vertices no patch touches get 0.
-    """
-    values = np.asarray(patch_values, dtype=np.float64)
-    if values.shape[:1] != (len(patches),) or values.ndim > 2:
-        raise PatchError(
-            f"patch_values must be ({len(patches)},) or ({len(patches)}, C), got {values.shape}"
-        )
-    if not np.isfinite(values).all():
-        raise PatchError("patch_values has non-finite entries")
-    return patches.vertex_adjacency() @ values
-
-
-def interpolate_at(
-    patches: Patches,
-    tri_index: np.ndarray,
-    bary_u: np.ndarray,
-    bary_v: np.ndarray,
-    vertex_values: np.ndarray,
-) -> np.ndarray:
-    """Linear interpolation of vertex values at points on patches (Embree barycentrics).
-
-    Parameters
-    ----------
-    tri_index : int array (N,), patch index (e.g. ``Hits.prim_id`` of a caster built on
-        ``patches.vertices, patches.triangles``); must be a valid patch (no misses)
-    bary_u, bary_v : float arrays (N,); the point is (1-u-v) v0 + u v1 + v v2
-    vertex_values : float array (P_v,) or (P_v, C)
-
-    Returns
-    -------
-    float64 array (N,) or (N, C).
-    """
-    idx = np.asarray(tri_index)
-    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
-        raise PatchError(f"tri_index must be a 1-D integer array, got {idx.dtype} {idx.shape}")
-    if idx.size and (idx.min() < 0 or idx.max() >= len(patches)):
-        raise PatchError(
-            f"tri_index must lie in [0, {len(patches)}), got [{idx.min()}, {idx.max()}]"
-            " (misses, prim_id -1, must be removed first)"
-        )
-    u = np.asarray(bary_u, dtype=np.float64)
-    v = np.asarray(bary_v, dtype=np.float64)
-    if u.shape != idx.shape or v.shape != idx.shape:
-        raise PatchError(f"bary_u, bary_v must have shape {idx.shape}, got {u.shape}, {v.shape}")
-    values = np.asarray(vertex_values, dtype=np.float64)
-    if values.shape[:1] != (patches.vertices.shape[0],):
-        raise PatchError(
-            f"vertex_values must have {patches.vertices.shape[0]} rows, got {values.shape}"
-        )
-    corner = np.asarray(patches.triangles)[idx]
-    w = np.stack([1.0 - u - v, u, v], axis=1)
-    if values.ndim == 1:
-        return np.einsum("nk,nk->n", w, values[corner])
-    return np.einsum("nk,nkc->nc", w, values[corner])
-
-
-def save_patches(p: Patches, directory: Path) -> None:
-    """Write ``p`` as one ``.npy`` per array plus ``patches.json`` (names and scalars)."""
-    directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
-    for name in ARRAYS:
-        np.save(directory / f"{name}.npy", np.ascontiguousarray(getattr(p, name)))
-    meta = {
-        "format": FORMAT,
-        "polygon_names": list(p.polygon_names),
-        "target_size_m": p.target_size_m,
-        "dropped_zero_area": p.dropped_zero_area,
-        "nonconforming_polygons": list(p.nonconforming_polygons),
-        "patches": len(p),
-        "vertices": int(p.vertices.shape[0]),
-    }
-    (directory / "patches.json").write_text(json.dumps(meta, indent=1))
-
-
-def load_patches(directory: Path, mmap: bool = True) -> Patches:
-    """Read what :func:`save_patches` wrote; arrays memory-mapped read-only if ``mmap``."""
-    directory = Path(directory)
-    meta_path = directory / "patches.json"
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise PatchError(f"{meta_path}: cannot read patch metadata: {exc}") from exc
-    if meta.get("format") != FORMAT:
-        raise PatchError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-    arrays = {}
-    for name in ARRAYS:
-        path = directory / f"{name}.npy"
-        try:
-            arrays[name] = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise PatchError(f"{path}: cannot read patch array: {exc}") from exc
-    if arrays["triangles"].shape != (meta["patches"], 3):
-        raise PatchError(
-            f"{directory}: triangles.npy has shape {arrays['triangles'].shape}, "
-            f"patches.json says {meta['patches']} patches"
-        )
-    return Patches(
-        polygon_names=tuple(meta["polygon_names"]),
-        target_size_m=float(meta["target_size_m"]),
-        dropped_zero_area=int(meta["dropped_zero_area"]),
-        nonconforming_polygons=tuple(meta["nonconforming_polygons"]),
-        **arrays,
     )

@@ -2,11 +2,9 @@
 
 The forward half of Grosch, Müller, Kresse 2003 ("Inverse lighting for photorealistic object
 insertion", section 2.1): every patch's radiosity is its reflectance times the irradiance it
-receives, directly from the light (``E``, :mod:`relight.transport.direct_light`) and from every
-other
-patch through the form factors ``F`` (:mod:`relight.transport.form_factor_sampling`). In the
-bundle's radiance
-convention a diffuse patch shows L = rho/pi (I cos(theta) / r^2 + E_indirect), so with
+receives, directly from the light (``E``, :mod:`relight.transport.direct_light`) and from
+every other patch through the form factors ``F``. In the bundle's radiance convention a
+diffuse patch shows L = rho/pi (I cos(theta) / r^2 + E_indirect), so with
 B = pi L and E_indirect = sum_j F_ij B_j::
 
     B = rho (E + F B)   <=>   (I - diag(rho) F) B = rho E          (one system per channel)
@@ -36,8 +34,9 @@ Solvers
 -------
 ``direct`` (LU of I - diag(rho) F, float64) while P <= ``direct_max_patches``; ``gmres``
 (matrix-free, restarted, warm-startable) beyond; ``jacobi`` (B <- rho (E + F B)) as the simple
-reference. :func:`update_radiosity` re-solves a changed system (patches appended, E or F
-changed) by GMRES started from the cached solution, to the same true error bound.
+reference (both in :mod:`relight.transport.radiosity_iterative`). :func:`update_radiosity`
+re-solves a changed system (patches appended, E or F changed) by GMRES started from the cached
+solution, to the same true error bound.
 """
 
 from __future__ import annotations
@@ -49,7 +48,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
-from scipy.sparse.linalg import LinearOperator, gmres
+
+from relight.transport.radiosity_iterative import Channel, error_bound, solve_gmres, solve_jacobi
 
 logger = logging.getLogger(__name__)
 
@@ -233,82 +233,6 @@ def validate_system(
     return F, rho, E, q
 
 
-def _bound(F: np.ndarray, rho_c: np.ndarray, b_c: np.ndarray, B_c: np.ndarray, q_c: float):
-    """(residual_inf, error_bound, relative_error_bound) of approximation B_c of channel c."""
-    r = b_c - (B_c - rho_c * (F @ B_c))
-    residual = float(np.abs(r).max())
-    bound = residual / (1.0 - q_c)
-    scale = float(np.abs(B_c).max())
-    rel = bound / scale if scale > 0 else (0.0 if bound == 0 else math.inf)
-    return residual, bound, rel
-
-
-def _solve_gmres(F, rho_c, b_c, x0, q_c, tol, max_iter, restart):
-    """GMRES on (I - diag(rho) F) x = b until the Neumann bound <= tol ||x||_inf.
-
-    Returns (x, iterations, matvecs).
-    """
-    p = b_c.shape[0]
-    counter = {"matvecs": 0, "iterations": 0}
-
-    def matvec(x: np.ndarray) -> np.ndarray:
-        counter["matvecs"] += 1
-        x = np.ravel(x)
-        return x - rho_c * (F @ x)
-
-    A = LinearOperator((p, p), matvec=matvec, dtype=np.float64)
-    x = x0.copy()
-    atol = math.inf
-    while counter["iterations"] < max_iter:
-        residual, bound, _rel = _bound(F, rho_c, b_c, x, q_c)
-        scale = float(np.abs(x).max()) or float(np.abs(b_c).max())
-        if bound <= tol * float(np.abs(x).max()) or residual == 0.0:
-            break
-        # Ask GMRES for a 2-norm residual that makes the inf-norm bound hold (||r||_inf <= ||r||_2)
-        atol = min(atol, 0.5 * tol * scale * (1.0 - q_c))
-        before = counter["iterations"]
-        left = max_iter - counter["iterations"]
-        m = min(restart, left)
-
-        def count(_pr_norm: float) -> None:
-            counter["iterations"] += 1
-
-        x, _info = gmres(
-            A,
-            b_c,
-            x0=x,
-            rtol=0.0,
-            atol=atol,
-            restart=m,
-            maxiter=max(1, math.ceil(left / m)),
-            callback=count,
-            callback_type="pr_norm",
-        )
-        if counter["iterations"] == before:
-            # GMRES's own (recursive) residual met atol but the true one does not: tighten
-            atol *= 0.1
-            if atol < 1e-300:
-                break
-    return x, counter["iterations"], counter["matvecs"]
-
-
-def _solve_jacobi(F, rho_c, b_c, x0, q_c, tol, max_iter):
-    """Jacobi sweeps x <- b + rho F x until the Neumann bound <= tol ||x||_inf.
-
-    The step x_{k+1} - x_k is the residual of x_k, so the bound costs nothing extra.
-    Returns (x, sweeps, matvecs).
-    """
-    x = x0.copy()
-    for k in range(max_iter):
-        x_next = b_c + rho_c * (F @ x)
-        step = float(np.abs(x_next - x).max())
-        x = x_next
-        # Bound of x_{k+1}: its residual is at most q * step, so error <= q step / (1 - q)
-        if q_c * step / (1.0 - q_c) <= tol * float(np.abs(x).max()) or step == 0.0:
-            return x, k + 1, k + 1
-    return x, max_iter, max_iter
-
-
 def solve_radiosity(
     F: np.ndarray,
     rho: np.ndarray,
@@ -361,10 +285,7 @@ def solve_radiosity(
     RadiositySolverError
         The iteration limit was reached before the error bound met ``tol``.
     """
-    if not (tol > 0 and math.isfinite(tol)):
-        raise RadiosityInputError(f"tol must be a positive finite number, got {tol}")
-    if max_iter < 1:
-        raise RadiosityInputError(f"max_iter must be >= 1, got {max_iter}")
+    _check_options(tol, max_iter)
     F, rho, E, q = validate_system(F, rho, E, polygon_of_patch, polygon_names)
     p = F.shape[0]
     if method == "auto":
@@ -372,13 +293,30 @@ def solve_radiosity(
     if method not in ("direct", "gmres", "jacobi"):
         raise RadiosityInputError(f"method must be auto, direct, gmres or jacobi, got {method!r}")
     b = rho * E
-    if B0 is None:
-        B0 = b.copy()
-    else:
-        B0 = np.asarray(B0, dtype=np.float64)
-        if B0.shape != (p, 3) or not np.isfinite(B0).all():
-            raise RadiosityInputError(f"B0 must be a finite ({p}, 3) array, got {B0.shape}")
+    solution = _solve_channels(
+        F, rho, b, q, _start_guess(B0, b, p), _Solver(method, tol, max_iter, restart)
+    )
+    _report(solution, p, raise_on_failure)
+    return solution
 
+
+@dataclass(frozen=True)
+class _Solver:
+    """How each channel is solved: ``method`` (direct, gmres, jacobi), the relative tolerance,
+    the iteration limit and GMRES's restart length."""
+
+    method: str
+    tol: float
+    max_iter: int
+    restart: int
+
+
+def _solve_channels(
+    F: np.ndarray, rho: np.ndarray, b: np.ndarray, q: np.ndarray, B0: np.ndarray, solver: _Solver
+) -> RadiositySolution:
+    """Solve the three channels (a channel equal to an earlier one is copied) and bound
+    each one's true error from its recomputed residual."""
+    p = F.shape[0]
     B = np.empty((p, 3))
     iterations = np.zeros(3, np.int64)
     matvecs = np.zeros(3, np.int64)
@@ -387,35 +325,15 @@ def solve_radiosity(
     rel = np.zeros(3)
     for c in range(3):
         # A channel identical to an earlier one (grey albedo and light) is that solution
-        same = [
-            k
-            for k in range(c)
-            if np.array_equal(rho[:, k], rho[:, c])
-            and np.array_equal(b[:, k], b[:, c])
-            and np.array_equal(B0[:, k], B0[:, c])
-        ]
-        if same:
-            k = same[0]
+        k = _same_channel(rho, b, B0, c)
+        if k is not None:
             B[:, c], iterations[c], matvecs[c] = B[:, k], iterations[k], matvecs[k]
             residual[c], bound[c], rel[c] = residual[k], bound[k], rel[k]
             continue
-        # Solve channel c by the chosen method
-        if method == "direct":
-            A = np.eye(p) - rho[:, c, None] * F
-            B[:, c] = scipy.linalg.lu_solve(scipy.linalg.lu_factor(A, check_finite=False), b[:, c])
-        elif method == "gmres":
-            B[:, c], iterations[c], matvecs[c] = _solve_gmres(
-                F, rho[:, c], b[:, c], B0[:, c], q[c], tol, max_iter, restart
-            )
-        else:
-            B[:, c], iterations[c], matvecs[c] = _solve_jacobi(
-                F, rho[:, c], b[:, c], B0[:, c], q[c], tol, max_iter
-            )
-        # Bound the true error from the recomputed residual
-        residual[c], bound[c], rel[c] = _bound(F, rho[:, c], b[:, c], B[:, c], q[c])
-
-    converged = bool((rel <= tol).all())
-    solution = RadiositySolution(
+        ch = Channel(F, rho[:, c], b[:, c], q[c])
+        B[:, c], iterations[c], matvecs[c] = _solve_channel(ch, B0[:, c], solver)
+        residual[c], bound[c], rel[c] = error_bound(ch, B[:, c])
+    return RadiositySolution(
         B=B,
         residual=residual,
         error_bound=bound,
@@ -423,10 +341,57 @@ def solve_radiosity(
         q=q,
         iterations=iterations,
         matvecs=matvecs,
-        converged=converged,
-        method=method,
-        tol=float(tol),
+        converged=bool((rel <= solver.tol).all()),
+        method=solver.method,
+        tol=float(solver.tol),
     )
+
+
+def _check_options(tol: float, max_iter: int) -> None:
+    """:class:`RadiosityInputError` for a tolerance or iteration limit out of range."""
+    if not (tol > 0 and math.isfinite(tol)):
+        raise RadiosityInputError(f"tol must be a positive finite number, got {tol}")
+    if max_iter < 1:
+        raise RadiosityInputError(f"max_iter must be >= 1, got {max_iter}")
+
+
+def _start_guess(B0: np.ndarray | None, b: np.ndarray, p: int) -> np.ndarray:
+    """The iterative methods' start, float64 (P, 3): ``B0`` if given, else rho E."""
+    if B0 is None:
+        return b.copy()
+    B0 = np.asarray(B0, dtype=np.float64)
+    if B0.shape != (p, 3) or not np.isfinite(B0).all():
+        raise RadiosityInputError(f"B0 must be a finite ({p}, 3) array, got {B0.shape}")
+    return B0
+
+
+def _same_channel(rho: np.ndarray, b: np.ndarray, B0: np.ndarray, c: int) -> int | None:
+    """The first channel before ``c`` whose rho, rho E and start equal channel c's, or None."""
+    for k in range(c):
+        if (
+            np.array_equal(rho[:, k], rho[:, c])
+            and np.array_equal(b[:, k], b[:, c])
+            and np.array_equal(B0[:, k], B0[:, c])
+        ):
+            return k
+    return None
+
+
+def _solve_channel(ch: Channel, x0: np.ndarray, solver: _Solver) -> tuple[np.ndarray, int, int]:
+    """One channel by LU, GMRES or Jacobi: (x, iterations, matvecs)."""
+    if solver.method == "direct":
+        A = np.eye(ch.b.shape[0]) - ch.rho[:, None] * ch.F
+        return scipy.linalg.lu_solve(scipy.linalg.lu_factor(A, check_finite=False), ch.b), 0, 0
+    if solver.method == "gmres":
+        return solve_gmres(ch, x0, solver.tol, solver.max_iter, solver.restart)
+    return solve_jacobi(ch, x0, solver.tol, solver.max_iter)
+
+
+def _report(solution: RadiositySolution, p: int, raise_on_failure: bool) -> None:
+    """Log the solve; :class:`RadiositySolverError` if it missed its tolerance and should
+    raise."""
+    method, rel, tol = solution.method, solution.relative_error_bound, solution.tol
+    q, iterations, residual = solution.q, solution.iterations, solution.residual
     logger.info(
         "radiosity %s: P=%d, q=%s, iterations=%s, relative error bound=%s",
         method,
@@ -435,14 +400,13 @@ def solve_radiosity(
         iterations,
         rel,
     )
-    if not converged and raise_on_failure:
+    if not solution.converged and raise_on_failure:
         raise RadiositySolverError(
             f"radiosity ({method}, P={p}) did not converge: relative error bound {rel} > tol "
             f"{tol} after {iterations} iterations (residual {residual}, Neumann factor q={q}; "
             "raise max_iter, or albedo near 1 makes the system slow)",
             solution,
         )
-    return solution
 
 
 def update_radiosity(

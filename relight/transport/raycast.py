@@ -5,6 +5,10 @@ rays of the radiosity solution, the view renderer, and picking a surface point f
 (Grosch, Müller, Kresse 2003, "Inverse lighting for photorealistic object insertion"; the
 paper's form factors and shadow tests are ray casts). The rest of the project never imports
 ``embreex``; it calls :class:`RayCaster`, :class:`CompositeCaster` and :func:`offset_origins`.
+What they return (:class:`~relight.transport.ray_batches.Hits`), the checks of their
+arguments and their interface (:class:`~relight.transport.ray_batches.RayQueries`) are pure
+NumPy in :mod:`relight.transport.ray_batches`, shared with the NumPy twin
+(:mod:`relight.transport.raycast_numpy`).
 
 Conventions
 -----------
@@ -36,6 +40,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from abc import abstractmethod
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -43,6 +48,16 @@ from typing import Literal
 
 import numpy as np
 from embreex import mesh_construction, rtcore_scene
+
+from relight.transport.ray_batches import (
+    Hits,
+    RayBatch,
+    RayCastError,
+    RayChunk,
+    RayQueries,
+    face_normals_of,
+    validate_mesh,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -64,49 +79,6 @@ balance); bigger batches come in chunks of :data:`MAX_CHUNK_RAYS`."""
 
 _pool: ThreadPoolExecutor | None = None
 _pool_lock = threading.Lock()
-
-
-class RayCastError(ValueError):
-    """Degenerate geometry or rays given to a ray caster (message says what and where)."""
-
-
-@dataclass(frozen=True)
-class Hits:
-    """Closest hits of N rays.
-
-    Attributes
-    ----------
-    t : float32 array (N,)
-        Metres along the unit ray direction; ``np.inf`` on a miss.
-    prim_id : int64 array (N,)
-        Triangle index into the faces of geometry ``geom_id``; ``-1`` on a miss.
-    u, v : float32 arrays (N,)
-        Barycentrics of the hit: point = (1-u-v) v0 + u v1 + v v2; 0 on a miss.
-    geom_id : int64 array (N,)
-        Which geometry was hit: 0 the scene, 1+k object k of a :class:`CompositeCaster`;
-        ``-1`` on a miss.
-    """
-
-    t: np.ndarray
-    prim_id: np.ndarray
-    u: np.ndarray
-    v: np.ndarray
-    geom_id: np.ndarray = field(default=None)  # type: ignore[assignment]
-
-    def __post_init__(self) -> None:
-        if self.geom_id is None:
-            object.__setattr__(self, "geom_id", np.where(self.prim_id >= 0, 0, -1))
-
-    @property
-    def hit(self) -> np.ndarray:
-        """bool array (N,): True where the ray hit something."""
-        return self.prim_id >= 0
-
-    def points(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
-        """Hit points, float64 (N, 3) metres in the rays' frame; NaN rows on a miss."""
-        origins, unit, _, _ = validate_rays(origins, directions)
-        t = np.where(self.hit, self.t.astype(np.float64), np.nan)
-        return origins + t[:, None] * unit
 
 
 def _thread_pool() -> ThreadPoolExecutor:
@@ -142,199 +114,50 @@ def _parallel_chunks(job: Callable[[slice], None], n: int) -> None:
         pass
 
 
-def _bound(name: str, value: float | np.ndarray, n: int) -> np.ndarray:
-    """A ray bound as a float array of shape () or (N,) (float32 kept, others as float64).
-
-    A scalar is checked here; the values of a per-ray bound by :func:`_bounds_at`, chunk by
-    chunk, so that the scan runs on the pool's threads.
-    """
-    arr = np.asarray(value)
-    if not np.issubdtype(arr.dtype, np.floating) or arr.dtype.itemsize > 8:
-        arr = arr.astype(np.float64)
-    if arr.ndim != 0 and arr.shape != (n,):
-        raise RayCastError(f"{name} must be a scalar or shape ({n},), got shape {arr.shape}")
-    if arr.ndim == 0:
-        _check_bound(name, arr, 0)
-    return arr
-
-
-def _check_bound(name: str, values: np.ndarray, offset: int) -> None:
-    """No NaN in a bound (and ``tnear`` finite and >= 0); errors name the first bad ray by
-    its index in the whole batch (``offset`` + its index in ``values``)."""
-    nan = np.isnan(values)
-    if nan.any():
-        raise RayCastError(f"{name} has NaN at ray {offset + int(np.argmax(nan.ravel()))}")
-    if name == "tnear":
-        bad = (~np.isfinite(values) | (values < 0)).ravel()
-        if bad.any():
-            first = int(np.argmax(bad))
-            raise RayCastError(
-                f"tnear must be finite and >= 0, got {values.ravel()[first]} at ray "
-                f"{offset + first}"
-            )
-
-
-def _bounds_at(tnear: np.ndarray, tfar: np.ndarray, sl: slice) -> tuple[np.ndarray, np.ndarray]:
-    """The chunk ``sl`` of both bounds, the per-ray ones checked (:func:`_check_bound`;
-    scalars were checked by :func:`_bound`)."""
-    tn, tf = _at(tnear, sl), _at(tfar, sl)
-    for name, b in (("tnear", tn), ("tfar", tf)):
-        if b.ndim:
-            _check_bound(name, b, sl.start or 0)
-    return tn, tf
-
-
-def _check_batch(
-    origins: np.ndarray,
-    directions: np.ndarray,
-    tnear: float | np.ndarray,
-    tfar: float | np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Shapes and bounds of a ray batch (cheap checks; values are checked per chunk)."""
-    o = np.asarray(origins)
-    d = np.asarray(directions)
-    if o.ndim != 2 or o.shape[1] != 3:
-        raise RayCastError(f"origins must have shape (N, 3), got {o.shape}")
-    if d.shape != o.shape:
-        raise RayCastError(f"directions must have the origins' shape {o.shape}, got {d.shape}")
-    if not (np.issubdtype(o.dtype, np.number) and np.issubdtype(d.dtype, np.number)):
-        raise RayCastError(f"origins and directions must be numeric, got {o.dtype}, {d.dtype}")
-    n = o.shape[0]
-    return o, d, _bound("tnear", tnear, n), _bound("tfar", tfar, n)
-
-
-def _first_bad(what: str, bad: np.ndarray, offset: int) -> RayCastError:
-    return RayCastError(f"{int(bad.sum())} {what} (first: ray {offset + int(np.argmax(bad))})")
-
-
-def _unit_chunk(
-    origins: np.ndarray, directions: np.ndarray, sl: slice
-) -> tuple[np.ndarray, np.ndarray]:
-    """Float64 origins and unit directions of one chunk; raises on bad rays (global index)."""
-    o = np.asarray(origins[sl], dtype=np.float64)
-    d = np.asarray(directions[sl], dtype=np.float64)
-    offset = sl.start or 0
-    if not np.isfinite(o.sum()):
-        raise _first_bad("origins are not finite", ~np.isfinite(o).all(axis=1), offset)
-    length = np.sqrt(np.einsum("ij,ij->i", d, d))
-    if not np.isfinite(length).all():
-        raise _first_bad("directions are not finite", ~np.isfinite(d).all(axis=1), offset)
-    if (length <= 1e-30).any():
-        raise _first_bad("directions have zero length", length <= 1e-30, offset)
-    return o, d / length[:, None]
-
-
-_MIN_LENGTH2_F32 = 1e-30
-"""Squared float32 direction lengths at or below this take the float64 path."""
-
-_UNIT_TOLERANCE = 4e-7
-"""Directions whose squared float32 length is this close to 1 are cast as they are."""
-
-
-def _rays32_chunk(
-    origins: np.ndarray, directions: np.ndarray, sl: slice
-) -> tuple[np.ndarray, np.ndarray]:
-    """Float32 C-contiguous origins and unit directions of one chunk, as Embree takes them.
-
-    At most one converting copy of each array (none for float32 input whose directions are
-    already unit), the normalisation in place. Rays whose float32 form is not usable
-    (non-finite, zero or overflowing length) go through the float64 checks of
-    :func:`_unit_chunk`, which raise with the ray's global index. The arrays returned may be
-    views of the caller's: they are never written to.
-    """
-    o = np.ascontiguousarray(origins[sl], dtype=np.float32)
-    d = np.ascontiguousarray(directions[sl], dtype=np.float32)
-    if not o.shape[0]:
-        return o, d
-    with np.errstate(over="ignore", invalid="ignore"):  # such rays take the float64 path
-        square = np.square(d)
-        length2 = np.add(square[:, 0], square[:, 1])
-        length2 += square[:, 2]
-    lo, hi = length2.min(), length2.max()
-    if not (np.isfinite(o.sum()) and lo > _MIN_LENGTH2_F32 and hi < np.inf):
-        o64, unit64 = _unit_chunk(origins, directions, sl)
-        return o64.astype(np.float32), unit64.astype(np.float32)
-    if lo < 1.0 - _UNIT_TOLERANCE or hi > 1.0 + _UNIT_TOLERANCE:
-        if np.may_share_memory(d, directions):
-            d = d.copy()
-        d /= np.sqrt(length2, out=length2)[:, None]
-    return o, d
-
-
-def _at(bound: np.ndarray, sl: slice) -> np.ndarray:
-    """The chunk of a bound that may be a scalar."""
-    return bound[sl] if bound.ndim else bound
-
-
-def validate_rays(
-    origins: np.ndarray,
-    directions: np.ndarray,
-    tnear: float | np.ndarray = 0.0,
-    tfar: float | np.ndarray = np.inf,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Check a ray batch and normalise its directions.
-
-    Parameters
-    ----------
-    origins, directions : float arrays (N, 3), metres / any non-zero length
-    tnear, tfar : scalar or float array (N,), metres; ``tnear >= 0``, finite
-
-    Returns
-    -------
-    origins (N, 3) float64, unit directions (N, 3) float64, tnear (N,), tfar (N,) float64.
-
-    Raises
-    ------
-    RayCastError
-        Wrong shapes, non-finite origins or directions, zero-length directions, NaN or
-        negative ``tnear``.
-    """
-    o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-    n = o.shape[0]
-    tn, tf = _bounds_at(tn, tf, slice(0, n))
-    o, unit = _unit_chunk(o, d, slice(0, n))
-    return (
-        o,
-        unit,
-        np.broadcast_to(tn, (n,)).astype(np.float64),
-        np.broadcast_to(tf, (n,)).astype(np.float64),
+def _unfilled_hits(n: int) -> Hits:
+    """Hits of n rays, uninitialised: every chunk job writes all fields of its slice."""
+    return Hits(
+        t=np.empty(n, dtype=np.float32),
+        prim_id=np.empty(n, dtype=np.int64),
+        u=np.empty(n, dtype=np.float32),
+        v=np.empty(n, dtype=np.float32),
+        geom_id=np.empty(n, dtype=np.int64),
     )
 
 
-def _validate_mesh(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices float64 (V, 3) and faces int64 (F, 3), checked; raises :class:`RayCastError`."""
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise RayCastError(f"vertices must have shape (V, 3), got {v.shape}")
-    if f.ndim != 2 or f.shape[1] != 3:
-        raise RayCastError(f"faces must have shape (F, 3), got {f.shape}")
-    if f.shape[0] == 0:
-        raise RayCastError("the mesh has no faces: nothing to cast rays against")
-    if not np.issubdtype(f.dtype, np.integer):
-        raise RayCastError(f"faces must be integer vertex indices, got dtype {f.dtype}")
-    f = f.astype(np.int64)
-    if f.min() < 0 or f.max() >= v.shape[0]:
-        raise RayCastError(
-            f"face indices must lie in [0, {v.shape[0]}), got [{f.min()}, {f.max()}]"
-        )
-    bad = ~np.isfinite(v).all(axis=1)
-    if bad.any():
-        raise RayCastError(
-            f"{int(bad.sum())} vertices are not finite (first: vertex {np.argmax(bad)})"
-        )
-    return v, f
+class _ChunkedQueries(RayQueries):
+    """``intersect`` and ``occluded`` of the Embree casters: a checked batch cast in chunks
+    (:func:`_parallel_chunks`), each chunk converted to float32 and checked on its thread,
+    then cast by the subclass's ``_intersect_chunk`` / ``_occluded_chunk``."""
+
+    def _intersect(self, batch: RayBatch) -> Hits:
+        hits = _unfilled_hits(batch.n)
+
+        def job(sl: slice) -> None:
+            self._intersect_chunk(batch.chunk32(sl), hits, sl)
+
+        _parallel_chunks(job, batch.n)
+        return hits
+
+    def _occluded(self, batch: RayBatch) -> np.ndarray:
+        blocked = np.zeros(batch.n, dtype=bool)
+
+        def job(sl: slice) -> None:
+            blocked[sl] = self._occluded_chunk(batch.chunk32(sl))
+
+        _parallel_chunks(job, batch.n)
+        return blocked
+
+    @abstractmethod
+    def _intersect_chunk(self, rays: RayChunk, hits: Hits, sl: slice) -> None:
+        """Write the closest hits of the chunk ``rays`` (the rays ``sl``) into ``hits[sl]``."""
+
+    @abstractmethod
+    def _occluded_chunk(self, rays: RayChunk) -> np.ndarray:
+        """bool (n,) occlusion of the chunk ``rays``."""
 
 
-def face_normals_of(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unit normals (F, 3) float64 of (v1 - v0) x (v2 - v0) (Embree's Ng); 0 for zero area."""
-    tri = vertices[faces]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
-
-
-class RayCaster:
+class RayCaster(_ChunkedQueries):
     """Embree BVH over a triangle mesh (float32 internally).
 
     Parameters
@@ -344,7 +167,7 @@ class RayCaster:
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
-        self.vertices, self.faces = _validate_mesh(vertices, faces)
+        self.vertices, self.faces = validate_mesh(vertices, faces)
         self.face_normals = face_normals_of(self.vertices, self.faces)
         self._scene = rtcore_scene.EmbreeScene(robust=True)
         # Keep the mesh object alive as long as the scene that references it.
@@ -416,60 +239,16 @@ class RayCaster:
             v[miss] = 0.0
         return t, prim, u, v
 
-    def intersect(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        tnear: float | np.ndarray = 0.0,
-        tfar: float | np.ndarray = np.inf,
-    ) -> Hits:
-        """Closest hit of each ray.
+    def _intersect_chunk(self, rays: RayChunk, hits: Hits, sl: slice) -> None:
+        """Closest hits of one chunk, written into ``hits[sl]`` (``t`` in place)."""
+        o, d, tnear, tfar = rays
+        _, prim, u, v = self._cast_chunk(o, d, tnear, tfar, "INTERSECT", t_out=hits.t[sl])
+        hits.prim_id[sl], hits.u[sl], hits.v[sl] = prim, u, v
+        np.minimum(prim, 0, out=hits.geom_id[sl])
 
-        Parameters
-        ----------
-        origins, directions : float arrays (N, 3); metres / any non-zero length
-        tnear, tfar : scalar or (N,) metres along the unit direction
-
-        Returns
-        -------
-        Hits with ``t`` in metres along the unit direction.
-
-        Raises
-        ------
-        RayCastError
-            Wrong shapes, non-finite or zero-length rays, NaN bounds, negative tnear.
-        """
-        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-        hits = _unfilled_hits(o.shape[0])
-
-        def job(sl: slice) -> None:
-            o_c, d_c = _rays32_chunk(o, d, sl)
-            tn_c, tf_c = _bounds_at(tn, tf, sl)
-            _, prim, u, v = self._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT", t_out=hits.t[sl])
-            hits.prim_id[sl], hits.u[sl], hits.v[sl] = prim, u, v
-            np.minimum(prim, 0, out=hits.geom_id[sl])
-
-        _parallel_chunks(job, o.shape[0])
-        return hits
-
-    def occluded(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        tnear: float | np.ndarray = 0.0,
-        tfar: float | np.ndarray = np.inf,
-    ) -> np.ndarray:
-        """bool (N,): True where something lies on the ray within ``[tnear, tfar]`` metres."""
-        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-        blocked = np.zeros(o.shape[0], dtype=bool)
-
-        def job(sl: slice) -> None:
-            o_c, d_c = _rays32_chunk(o, d, sl)
-            tn_c, tf_c = _bounds_at(tn, tf, sl)
-            blocked[sl] = self._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]
-
-        _parallel_chunks(job, o.shape[0])
-        return blocked
+    def _occluded_chunk(self, rays: RayChunk) -> np.ndarray:
+        """bool (n,): the mesh blocks the rays of one chunk."""
+        return self._cast_chunk(*rays, "OCCLUDED")[0]
 
     def occluded_segments(
         self,
@@ -497,17 +276,6 @@ class RayCaster:
                 f"origins and directions must both be (N, 3), got {o.shape}, {d.shape}"
             )
         return self._cast_chunk(o, d, 0.0, t_end, "OCCLUDED")[0]
-
-
-def _unfilled_hits(n: int) -> Hits:
-    """Hits of n rays, uninitialised: every chunk job writes all fields of its slice."""
-    return Hits(
-        t=np.empty(n, dtype=np.float32),
-        prim_id=np.empty(n, dtype=np.int64),
-        u=np.empty(n, dtype=np.float32),
-        v=np.empty(n, dtype=np.float32),
-        geom_id=np.empty(n, dtype=np.int64),
-    )
 
 
 @dataclass(frozen=True)
@@ -539,7 +307,7 @@ class ObjectInstance:
         object.__setattr__(self, "object_from_world", np.linalg.inv(m))
 
 
-class CompositeCaster:
+class CompositeCaster(_ChunkedQueries):
     """A static scene plus inserted objects, none of their BVHs rebuilt per request.
 
     Rays are mapped into each object's frame; the affine map keeps the ray parameter, so
@@ -560,66 +328,38 @@ class CompositeCaster:
         o_k = (o @ m[:3, :3].T + m[:3, 3]).astype(np.float32)
         return o_k, (d @ m[:3, :3].T).astype(np.float32)
 
-    def intersect(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        tnear: float | np.ndarray = 0.0,
-        tfar: float | np.ndarray = np.inf,
-    ) -> Hits:
-        """Closest hit over the scene and every object; see :meth:`RayCaster.intersect`."""
-        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-        hits = _unfilled_hits(o.shape[0])
+    def _intersect_chunk(self, rays: RayChunk, hits: Hits, sl: slice) -> None:
+        """Closest hits over the scene and every object of one chunk, into ``hits[sl]``."""
+        o_c, d_c, tn_c, tf_c = rays
+        t, prim, u, v = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT")
+        geom = np.where(prim >= 0, 0, -1)
+        for k, obj in enumerate(self.objects):
+            # Cast in object coordinates, only as far as the nearest hit so far
+            o_k, d_k = self._object_rays(k, o_c, d_c)
+            tf_k = np.minimum(tf_c, t)
+            t_k, p_k, u_k, v_k = obj.caster._cast_chunk(o_k, d_k, tn_c, tf_k, "INTERSECT")
+            closer = (p_k >= 0) & (t_k < t)
+            t = np.where(closer, t_k, t)
+            prim = np.where(closer, p_k, prim)
+            u = np.where(closer, u_k, u)
+            v = np.where(closer, v_k, v)
+            geom = np.where(closer, k + 1, geom)
+        hits.t[sl], hits.prim_id[sl], hits.u[sl], hits.v[sl] = t, prim, u, v
+        hits.geom_id[sl] = geom
 
-        def job(sl: slice) -> None:
-            o_c, d_c = _rays32_chunk(o, d, sl)
-            tn_c, tf_c = _bounds_at(tn, tf, sl)
-            t, prim, u, v = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "INTERSECT")
-            geom = np.where(prim >= 0, 0, -1)
-            for k, obj in enumerate(self.objects):
-                # Cast in object coordinates, only as far as the nearest hit so far
-                o_k, d_k = self._object_rays(k, o_c, d_c)
-                tf_k = np.minimum(tf_c, t)
-                t_k, p_k, u_k, v_k = obj.caster._cast_chunk(o_k, d_k, tn_c, tf_k, "INTERSECT")
-                closer = (p_k >= 0) & (t_k < t)
-                t = np.where(closer, t_k, t)
-                prim = np.where(closer, p_k, prim)
-                u = np.where(closer, u_k, u)
-                v = np.where(closer, v_k, v)
-                geom = np.where(closer, k + 1, geom)
-            hits.t[sl], hits.prim_id[sl], hits.u[sl], hits.v[sl] = t, prim, u, v
-            hits.geom_id[sl] = geom
-
-        _parallel_chunks(job, o.shape[0])
-        return hits
-
-    def occluded(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        tnear: float | np.ndarray = 0.0,
-        tfar: float | np.ndarray = np.inf,
-    ) -> np.ndarray:
-        """bool (N,): True where the scene or any object blocks the ray in ``[tnear, tfar]``."""
-        o, d, tn, tf = _check_batch(origins, directions, tnear, tfar)
-        blocked = np.zeros(o.shape[0], dtype=bool)
-
-        def job(sl: slice) -> None:
-            o_c, d_c = _rays32_chunk(o, d, sl)
-            tn_c, tf_c = _bounds_at(tn, tf, sl)
-            tn_c = np.broadcast_to(tn_c, (o_c.shape[0],))
-            tf_c = np.broadcast_to(tf_c, (o_c.shape[0],))
-            b = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]
-            for k, obj in enumerate(self.objects):
-                todo = ~b
-                if not todo.any():
-                    break
-                o_k, d_k = self._object_rays(k, o_c[todo], d_c[todo])
-                b[todo] = obj.caster._cast_chunk(o_k, d_k, tn_c[todo], tf_c[todo], "OCCLUDED")[0]
-            blocked[sl] = b
-
-        _parallel_chunks(job, o.shape[0])
-        return blocked
+    def _occluded_chunk(self, rays: RayChunk) -> np.ndarray:
+        """bool (n,): the scene or an object blocks the rays of one chunk."""
+        o_c, d_c, tn_c, tf_c = rays
+        tn_c = np.broadcast_to(tn_c, (o_c.shape[0],))
+        tf_c = np.broadcast_to(tf_c, (o_c.shape[0],))
+        b = self.scene._cast_chunk(o_c, d_c, tn_c, tf_c, "OCCLUDED")[0]
+        for k, obj in enumerate(self.objects):
+            todo = ~b
+            if not todo.any():
+                break
+            o_k, d_k = self._object_rays(k, o_c[todo], d_c[todo])
+            b[todo] = obj.caster._cast_chunk(o_k, d_k, tn_c[todo], tf_c[todo], "OCCLUDED")[0]
+        return b
 
 
 def offset_origins(

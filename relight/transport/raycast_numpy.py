@@ -5,6 +5,8 @@ Kresse 2003: form factors, shadow rays and the view renderer are ray casts); thi
 tests every ray against every triangle in float64, slowly and transparently, with the same
 interface and conventions (unit-direction ``t`` in metres, Embree's barycentrics
 hit = (1-u-v) v0 + u v1 + v v2, no back-face culling, a hit counts if tnear <= t <= tfar).
+Both take their interface, argument checks and :class:`~relight.transport.ray_batches.Hits`
+from :mod:`relight.transport.ray_batches` (pure NumPy), so this twin imports no ``embreex``.
 
 ``edge_tolerance`` (barycentric units, default 0) grows (> 0) or shrinks (< 0) every
 triangle: a test casts with +tol and -tol to find the rays that pass within about
@@ -15,12 +17,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from relight.transport.raycast import (
+from relight.transport.ray_batches import (
     Hits,
-    RayCastError,
-    _validate_mesh,
+    RayBatch,
+    RayQueries,
     face_normals_of,
-    validate_rays,
+    validate_mesh,
 )
 
 PAIRS_PER_CHUNK = 2_000_000
@@ -30,7 +32,7 @@ DET_EPS = 1e-14
 """|det| below this (m^2 scale) counts the ray parallel to the triangle."""
 
 
-class NumpyRayCaster:
+class NumpyRayCaster(RayQueries):
     """Brute-force Möller–Trumbore ray caster with the interface of ``RayCaster``.
 
     Parameters
@@ -43,7 +45,7 @@ class NumpyRayCaster:
     def __init__(
         self, vertices: np.ndarray, faces: np.ndarray, edge_tolerance: float = 0.0
     ) -> None:
-        self.vertices, self.faces = _validate_mesh(vertices, faces)
+        self.vertices, self.faces = validate_mesh(vertices, faces)
         self.face_normals = face_normals_of(self.vertices, self.faces)
         self.edge_tolerance = float(edge_tolerance)
         tri = self.vertices[self.faces]
@@ -54,6 +56,7 @@ class NumpyRayCaster:
     def _cast(
         self, o: np.ndarray, d: np.ndarray, tnear: np.ndarray, tfar: np.ndarray
     ) -> tuple[np.ndarray, ...]:
+        """Nearest hit (t, prim, u, v; float64 / int64) of validated float64 rays."""
         n, f = o.shape[0], self._v0.shape[0]
         t_best = np.full(n, np.inf)
         prim = np.full(n, -1, dtype=np.int64)
@@ -89,16 +92,9 @@ class NumpyRayCaster:
             v_best[sl] = np.where(hit, v[r, j], 0.0)
         return t_best, prim, u_best, v_best
 
-    def intersect(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        tnear: float | np.ndarray = 0.0,
-        tfar: float | np.ndarray = np.inf,
-    ) -> Hits:
-        """Closest hit of each ray; see ``RayCaster.intersect``."""
-        o, d, tn, tf = validate_rays(origins, directions, tnear, tfar)
-        t, prim, u, v = self._cast(o, d, tn, tf)
+    def _intersect(self, batch: RayBatch) -> Hits:
+        """Closest hit of each ray of a checked batch, every triangle tested in float64."""
+        t, prim, u, v = self._cast(*batch.validated())
         return Hits(
             t=t.astype(np.float32),
             prim_id=prim,
@@ -106,15 +102,9 @@ class NumpyRayCaster:
             v=v.astype(np.float32),
         )
 
-    def occluded(
-        self,
-        origins: np.ndarray,
-        directions: np.ndarray,
-        tnear: float | np.ndarray = 0.0,
-        tfar: float | np.ndarray = np.inf,
-    ) -> np.ndarray:
+    def _occluded(self, batch: RayBatch) -> np.ndarray:
         """bool (N,): True where a triangle lies on the ray within ``[tnear, tfar]``."""
-        return self.intersect(origins, directions, tnear, tfar).prim_id >= 0
+        return self._intersect(batch).prim_id >= 0
 
 
-__all__ = ["NumpyRayCaster", "RayCastError"]
+__all__ = ["NumpyRayCaster"]

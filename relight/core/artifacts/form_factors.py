@@ -1,5 +1,6 @@
 """The ``form_factors`` artifact: ``F.npy`` (P, P) float32 and, if present, ``row_stderr.npy``
-(P,), or ``form_factors.npz`` with the same keys."""
+(P,), or ``form_factors.npz`` with the same keys; the ``form_factors`` stage also writes
+``row_sum.npy`` (P,)."""
 
 from __future__ import annotations
 
@@ -26,3 +27,13 @@ def load_form_factors(tree: Path) -> tuple[np.ndarray, np.ndarray | None]:
             f"form_factors: expected F.npy (+ row_stderr.npy) or form_factors.npz with F; "
             f"the artifact holds {names} ({exc})"
         ) from None
+
+
+def write_form_factors(
+    out: Path, F: np.ndarray, row_stderr: np.ndarray, row_sum: np.ndarray
+) -> None:
+    """``F.npy`` (P, P) float32, ``row_stderr.npy`` and ``row_sum.npy`` (P,) float64."""
+    out = Path(out)
+    np.save(out / "F.npy", F)
+    np.save(out / "row_stderr.npy", row_stderr)
+    np.save(out / "row_sum.npy", row_sum)

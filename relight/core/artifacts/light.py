@@ -1,10 +1,17 @@
-"""The ``light`` and ``materials`` artifacts that ``inverse_radiosity`` writes
-(Grosch, Müller, Kresse 2003, sections 2.2-2.3) and the forward stages read.
+"""The ``light.position`` artifact that ``light_position`` writes, and the ``light`` and
+``materials`` artifacts that ``inverse_radiosity`` writes (Grosch, Müller, Kresse 2003,
+sections 2.2-2.4) and the forward stages read.
 
 ================================  ===========================================================
+``light.position/``               ``light_position.json``: ``position``, ``std_m`` and
+``light_position.json``           ``covariance_m2`` of the final answer, ``extent``,
+                                  ``source`` (``fit`` or ``fit+photometric``), the blocks
+                                  ``fit`` (3D), ``image_fit`` and ``refinement``: reload with
+                                  :func:`load_light_position`
 ``light/light.json``              the spec's ``light.json`` (position, fit, samples, frame) plus
                                   ``extent``, per-sample ``stderr`` and ``patch``, ``summary``
-``light/light.ies``               the goniometric, LM-63-2019 type C, luminance Y in the frame
+``light/light.ies``               the goniometric, LM-63-2019 type C, luminance Y in the
+                                  luminaire frame
 ``light/goniometric.npz``         the RGB table (``gamma_deg``, ``phi_deg``, ``rgb``,
                                   ``nearest_sample_deg``, ``coverage_deg``), ``frame``
                                   (``luminaire_from_world``), ``position``, ``extent``: reload
@@ -18,7 +25,9 @@
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,9 +37,48 @@ from relight.core.light import Light
 from relight.core.photometry_ies import write_ies
 from relight.pipeline.stage import StageFailure
 
+if TYPE_CHECKING:
+    from relight.core.artifacts.patches import Patches
+    from relight.inverse.definitions import Reconstruction
+
+LIGHT_POSITION_JSON = "light_position.json"
+
+
+@dataclass(frozen=True)
+class LightPosition:
+    """What the ``light.position`` artifact says of the light, as the inversion uses it.
+
+    position_in_world : float64 (3,), world metres (the final answer of ``light_position``)
+    extent_m : float64 (3,) metres, the annotated box, or None (a point light)
+    fit : the 3D fit's block of ``light_position.json`` (``rms_distance_m``, ...), or None
+    uncertainty : :func:`position_uncertainty` of the document
+    """
+
+    position_in_world: np.ndarray
+    extent_m: np.ndarray | None
+    fit: dict | None
+    uncertainty: dict | None
+
+
+def write_light_position(out: Path, document: dict) -> None:
+    """``light_position.json`` of the ``light_position`` stage (see the module table)."""
+    (Path(out) / LIGHT_POSITION_JSON).write_text(json.dumps(document, indent=1))
+
+
+def load_light_position(tree: Path) -> LightPosition:
+    """The ``light.position`` artifact (a stage's, or the bundle's own ``light.position``)."""
+    doc = read_json(Path(tree) / LIGHT_POSITION_JSON, "light.position")
+    extent = doc.get("extent")
+    return LightPosition(
+        np.asarray(doc["position"], dtype=np.float64),
+        None if extent is None else np.asarray(extent, float),
+        doc.get("fit"),
+        position_uncertainty(doc),
+    )
+
 
 def position_uncertainty(light_pos: dict) -> dict | None:
-    """The final light position's error as ``light.json`` reports it (None if given).
+    """The final light position's error as ``light.json`` reports it (None if not given).
 
     ``std_m`` and ``covariance_m2`` (world axes, metres) of the answer the light_position
     stage settled on, ``source`` (``fit`` or ``fit+photometric``) and, after the photometric
@@ -50,18 +98,12 @@ def position_uncertainty(light_pos: dict) -> dict | None:
 
 
 def write_light(
-    out: Path,
-    rec,
-    patches,
-    position,
-    extent,
-    fit: dict | None,
-    uncertainty: dict | None = None,
+    out: Path, light: Light, rec: Reconstruction, patches: Patches, estimate: LightPosition
 ) -> None:
-    """``light.json``, ``light.ies`` and ``goniometric.npz`` of a reconstruction."""
-
+    """``light.json``, ``light.ies`` and ``goniometric.npz`` of the light that inverse
+    radiosity recovered (``rec``: its intensity samples and figures) at ``estimate``."""
     out = Path(out)
-    g = rec.goniometric
+    g = light.goniometric
     names = patches.polygon_names
     samples = [
         {
@@ -79,17 +121,17 @@ def write_light(
             strict=True,
         )
     ]
-    fit_json = None
+    fit, fit_json = estimate.fit, None
     if fit is not None:
         fit_json = {k: fit[k] for k in ("rms_distance_m", "condition_number", "lines", "planes")}
         fit_json.update({k: v for k, v in fit.items() if k not in fit_json})
     doc = {
-        "position": [float(v) for v in position],
-        "position_uncertainty": uncertainty,
-        "extent": None if extent is None else [float(v) for v in extent],
+        "position": [float(v) for v in light.position_in_world],
+        "position_uncertainty": estimate.uncertainty,
+        "extent": None if estimate.extent_m is None else [float(v) for v in estimate.extent_m],
         "fit": fit_json,
         "samples": samples,
-        "frame": [[float(v) for v in row] for row in rec.luminaire_from_world],
+        "frame": [[float(v) for v in row] for row in light.luminaire_from_world],
         "summary": {
             "units": "photo radiance x m^2 per RGB channel",
             "goniometric_fit_rms_relative": float(g.fit.rms_relative),
@@ -110,13 +152,13 @@ def write_light(
         rgb=g.rgb,
         nearest_sample_deg=g.nearest_sample_deg,
         coverage_deg=np.float64(g.coverage_deg),
-        frame=rec.luminaire_from_world,
-        position=np.asarray(position, np.float64),
-        extent=np.zeros(3) if extent is None else np.asarray(extent, np.float64),
+        frame=light.luminaire_from_world,
+        position=light.position_in_world,
+        extent=light.extent_m,
     )
 
 
-def write_materials(out: Path, rec, polygon_names) -> None:
+def write_materials(out: Path, rec: Reconstruction, polygon_names: list[str]) -> None:
     """``materials.json`` (every polygon + ``uncertain``) and ``materials_errors.json``."""
     out = Path(out)
     doc = {n: [float(v) for v in rec.rho[k]] for k, n in enumerate(polygon_names)}
@@ -153,7 +195,7 @@ def load_light(tree: Path) -> Light:
         raise StageFailure(f"light: cannot read {path.name}: {exc}") from None
 
 
-def load_materials(tree: Path, polygon_names) -> np.ndarray:
+def load_materials(tree: Path, polygon_names: list[str]) -> np.ndarray:
     """Reflectance (K, 3) per polygon of ``polygon_names`` from a ``materials`` artifact."""
     doc = read_json(Path(tree) / "materials.json", "materials")
     missing = [n for n in polygon_names if n not in doc]

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Path, Request, Response
 from fastapi.responses import FileResponse
 
 from relight.service.db import Render
-from relight.service.deps import JobId, StateDep, TenantDep
+from relight.service.deps import JobId, ServiceState, StateDep, TenantDep
 from relight.service.errors import ApiError, responses
 from relight.service.routers.jobs import load_job
 from relight.service.schemas import ArtifactsPublic
@@ -20,7 +20,7 @@ router = APIRouter(prefix="/v1/jobs/{job_id}/artifacts", tags=["artifacts"])
 MAX_RANGES = 100
 
 
-def job_files(state, tenant: str, job_id: str) -> list[dict[str, Any]]:
+def job_files(state: ServiceState, tenant: str, job_id: str) -> list[dict[str, Any]]:
     """Every artifact of a job and of its finished renders (410 once retention deleted them)."""
     with state.db.reader() as session:
         job = load_job(session, tenant, job_id)

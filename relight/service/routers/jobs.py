@@ -15,7 +15,8 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Header, Query, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
 
 from relight.service import jobs as ops
 from relight.service import submit
@@ -45,7 +46,7 @@ SSE_EVENT = {
 }
 
 
-def load_job(session, tenant: str, job_id: uuid.UUID | str) -> Job:
+def load_job(session: Session, tenant: str, job_id: uuid.UUID | str) -> Job:
     """The tenant's job, or 404 (another tenant's id is 404 too)."""
     job = session.get(Job, str(job_id))
     if job is None or job.tenant_id != tenant or job.deleted_at is not None:
@@ -264,7 +265,7 @@ def restart_job(job_id: JobId, body: JobRestart, state: StateDep, tenant: Tenant
             raise ApiError(409, "the job is still being written; try again shortly")
         for sub in ("run", "renders"):
             shutil.rmtree(ops.job_dir(state.settings, job.id) / sub, ignore_errors=True)
-        session.execute(Render.__table__.delete().where(Render.job_id == job.id))
+        session.execute(delete(Render).where(Render.job_id == job.id))
         job.params = overrides
         job.state = "queued"
         job.error = None
@@ -299,9 +300,9 @@ def delete_job(job_id: JobId, state: StateDep, tenant: TenantDep) -> Response:
         state.runner.cancel(str(job_id))
     if not running and (state.runner is None or not state.runner.is_active(str(job_id))):
         with state.db.session() as session:
-            job = session.get(Job, str(job_id))
-            if job is not None:
-                session.execute(Render.__table__.delete().where(Render.job_id == job.id))
-                session.delete(job)
+            row = session.get(Job, str(job_id))
+            if row is not None:
+                session.execute(delete(Render).where(Render.job_id == row.id))
+                session.delete(row)
         ops.remove_job_files(state.settings, str(job_id))
     return Response(status_code=204)

@@ -17,11 +17,11 @@ import uuid
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Query, Request, Response, UploadFile
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from pydantic import ValidationError
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
+from starlette.datastructures import UploadFile
 
 from relight.pipeline.manifest import Render as Placement
 from relight.service import idempotency
@@ -34,6 +34,7 @@ from relight.service.limits import check_json_depth
 from relight.service.routers.artifacts import serve_file
 from relight.service.routers.jobs import load_job
 from relight.service.schemas import RenderPublic, RendersPublic
+from relight.service.settings import Limits
 from relight.service.views import render_public
 
 router = APIRouter(prefix="/v1/jobs/{job_id}/renders", tags=["renders"])
@@ -75,14 +76,9 @@ def _save_uploads(files: list[UploadFile], folder: Path) -> dict[str, Path]:
     return saved
 
 
-def _create(
-    state: ServiceState,
-    tenant: str,
-    job_id: str,
-    placement: Placement,
-    uploads: dict[str, Path],
-    key: str | None,
-) -> tuple[str, bool]:
+def _check_job(state: ServiceState, tenant: str, job_id: str, placement: Placement) -> None:
+    """The placement fits the limits and names a view of a succeeded job whose files are
+    kept (404, 409, 410 or 422 otherwise)."""
     limits = state.settings.limits
     if len(placement.objects) > limits.max_render_objects:
         raise ApiError(422, f"{len(placement.objects)} objects; limit {limits.max_render_objects}")
@@ -93,13 +89,15 @@ def _create(
         if job.state != "succeeded":
             raise ApiError(409, f"job is {job.state}; renders need a succeeded job")
         views = list(job.bundle.get("views", []))
-    stages = ops.initial_stages(state.settings.plugins)
     if placement.view not in views:
         raise ApiError(
             422, f"unknown view {placement.view!r}", [("render.view", f"views: {views}")]
         )
-    folder = ops.job_dir(state.settings, job_id)
-    bundle = (folder / "bundle").resolve()
+
+
+def _mesh_sources(bundle: Path, placement: Placement, uploads: dict[str, Path]) -> dict[str, Path]:
+    """Each object's mesh file: the upload named by its mesh path (or that path's last
+    part), else the file at that path inside the job's bundle (422 when neither)."""
     sources: dict[str, Path] = {}
     for i, obj in enumerate(placement.objects):
         given = uploads.get(obj.mesh) or uploads.get(PurePosixPath(obj.mesh).name)
@@ -114,18 +112,24 @@ def _create(
                 [(f"render.objects[{i}].mesh", "not found")],
             )
         sources[obj.mesh] = given
+    return sources
+
+
+def _request_sha(placement: Placement, sources: dict[str, Path]) -> str:
+    """The request's fingerprint for its idempotency key: the placement and the meshes' bytes."""
     digest = hashlib.sha256(placement.model_dump_json().encode())
     for rel in sorted(sources):
         digest.update(rel.encode())
         with open(sources[rel], "rb") as f:
             while chunk := f.read(1 << 20):
                 digest.update(chunk)
-    request_sha = digest.hexdigest()
-    replay = _replay(state, job_id, key, request_sha)
-    if replay is not None:
-        return replay, True
-    render_id = str(uuid.uuid4())
-    target = folder / "renders" / render_id
+    return digest.hexdigest()
+
+
+def _write_request(
+    target: Path, placement: Placement, sources: dict[str, Path], limits: Limits
+) -> None:
+    """The render's folder: its meshes (checked against the limits, 422) and placement.json."""
     target.mkdir(parents=True)
     for rel, source in sources.items():
         dest = target / rel
@@ -140,32 +144,40 @@ def _create(
     tmp = target / ".placement.json.tmp"
     tmp.write_text(placement.model_dump_json(indent=1, exclude_none=True))
     os.replace(tmp, target / "placement.json")
+
+
+def _create(
+    state: ServiceState,
+    tenant: str,
+    job_id: str,
+    placement: Placement,
+    uploads: dict[str, Path],
+    key: str | None,
+) -> tuple[str, bool]:
+    """Check, fingerprint and commit a render request; returns (render id, replayed)."""
+    _check_job(state, tenant, job_id, placement)
+    folder = ops.job_dir(state.settings, job_id)
+    sources = _mesh_sources((folder / "bundle").resolve(), placement, uploads)
+    request_sha = _request_sha(placement, sources)
+    scope = {"job_id": job_id}
+    replay = idempotency.replayed(state, Render, scope, key, request_sha, "render")
+    if replay is not None:
+        return replay.id, True
+    render_id = str(uuid.uuid4())
+    target = folder / "renders" / render_id
+    _write_request(target, placement, sources, state.settings.limits)
     row = Render(
         id=render_id,
         job_id=job_id,
         tenant_id=tenant,
         placement=placement.model_dump(mode="json", exclude_none=True),
-        stages=stages,
+        stages=ops.initial_stages(state.settings.plugins),
         idempotency_key=key,
         request_sha256=request_sha,
     )
-    try:
-        with state.db.session() as session:
-            session.add(row)
-    except IntegrityError:
-        shutil.rmtree(target, ignore_errors=True)
-        replay = _replay(state, job_id, key, request_sha)
-        if replay is None:
-            raise
-        return replay, True
-    state.notify()
-    return render_id, False
-
-
-def _replay(state: ServiceState, job_id: str, key: str | None, request_sha: str) -> str | None:
-    """The render an earlier request with this key created (409 if it was another request)."""
-    row = idempotency.replayed(state, Render, {"job_id": job_id}, key, request_sha, "render")
-    return None if row is None else row.id
+    return idempotency.insert_or_replay(
+        state, row, scope, "render", lambda: shutil.rmtree(target, ignore_errors=True)
+    )
 
 
 def _get(state: ServiceState, tenant: str, job_id: str, render_id: str) -> Render:

@@ -15,12 +15,14 @@ import hashlib
 import os
 import threading
 import uuid
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from relight.service import submit
 from relight.service.db import Upload, utcnow
@@ -43,11 +45,11 @@ def _lock(upload_id: str) -> threading.Lock:
         return _locks.setdefault(upload_id, threading.Lock())
 
 
-def _part_path(state: ServiceState, upload_id: str):
+def _part_path(state: ServiceState, upload_id: str) -> Path:
     return state.settings.data / "uploads" / f"{upload_id}.part"
 
 
-def _load(session, tenant: str, upload_id: str) -> Upload:
+def _load(session: Session, tenant: str, upload_id: str) -> Upload:
     upload = session.get(Upload, upload_id)
     if upload is None or upload.tenant_id != tenant:
         raise not_found("upload")
