@@ -171,3 +171,38 @@ def test_resolve_rejects_unknown_stages_keys_and_values():
         resolve_params(SPECS, {name: {field_name: {"not": "a value"}}})
     with pytest.raises(ParamError, match="STAGE.PARAM=VALUE"):
         parse_overrides(["no_dot=1"])
+
+
+@pytest.mark.parametrize(
+    ("stage_name", "options_path", "renamed"),
+    [
+        ("light_position", "relight.light.refine:RefineOptions", {}),
+        (
+            "inverse_radiosity",
+            "relight.inverse.definitions:InverseOptions",
+            {"joint": "joint_refinement"},
+        ),
+        (
+            "insert_objects",
+            "relight.insertion.request:InsertionSettings",
+            # per render, from the request; the ray offset from the Pixel Data Array
+            {"shadow_rays": None, "supersample": None, "ray_offset_m": None},
+        ),
+    ],
+)
+def test_science_option_defaults_are_the_declared_parameters(stage_name, options_path, renamed):
+    """The science's option dataclasses are what the stage passes on: every field of them is a
+    declared parameter of the stage with the same default (so the cache key sees it), or
+    (``None`` in ``renamed``) a value of the stage's input."""
+    import dataclasses
+    import importlib
+
+    module_name, _, class_name = options_path.partition(":")
+    options = getattr(importlib.import_module(module_name), class_name)
+    declared = SPECS[stage_name].params.model_fields
+    for field in dataclasses.fields(options):
+        name = renamed.get(field.name, field.name)
+        if name is None:
+            continue
+        assert name in declared, f"{class_name}.{field.name} is not a parameter of {stage_name}"
+        assert declared[name].default == field.default, f"{stage_name}.{name}"

@@ -20,6 +20,7 @@ photometric refinement from the photographs' shadows (:mod:`relight.light.refine
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from typing import TYPE_CHECKING, Literal
 
@@ -40,6 +41,27 @@ class LightPositionParams(StageParams):
     annotation_noise_px: float = Field(0.5, gt=0, description="expected annotation noise, pixels")
     photometric: bool = Field(True, description="refine the position from the photos' shadows")
     seed: int = Field(0, description="random seed of the photometric refinement")
+    tile_px: int = Field(8, ge=2, le=256, description="refinement group size, pixels")
+    coarse_tile_px: int = Field(32, ge=2, le=512, description="coarse grid search group size, px")
+    window_px: int = Field(8, ge=1, le=256, description="half-size of annotated-pixel windows, px")
+    dilate_px: int = Field(3, ge=0, le=64, description="dilation of the light-change region, px")
+    region_samples: int = Field(
+        32, ge=1, le=4096, description="light positions sampled to find that region"
+    )
+    search_sigma: float = Field(
+        4.0, gt=0, le=100, description="search radius, in initial standard deviations"
+    )
+    diff_step_m: float = Field(
+        0.003, gt=0, le=1, description="Fisher information's central-difference step, metres"
+    )
+    edge_chi2: float = Field(
+        25.0, ge=0, description="chi^2 drop a group needs to count as a shadow edge"
+    )
+    bootstrap: int = Field(200, ge=0, le=10000, description="bootstrap replicates (0: none)")
+    max_pixels: int = Field(100_000, ge=100, description="cap on the pixels used")
+    max_evaluations: int = Field(
+        600, ge=10, le=100_000, description="Nelder-Mead's objective evaluations per run"
+    )
 
 
 @stage(
@@ -103,7 +125,7 @@ def _refine(
     import numpy as np
 
     from relight.core.artifacts.hdr import read_view_photo
-    from relight.light.refine import refine_light_position
+    from relight.light.refine import RefineOptions, refine_light_position
     from relight.light.shadow_annotations import annotation_windows
 
     names = list(scene.cameras)
@@ -119,6 +141,9 @@ def _refine(
         light_extent=annotations.get("extent"),
         annotations=annotation_windows(annotations, names),
         rng=np.random.default_rng(ctx.params.seed),
+        options=RefineOptions(
+            **{f.name: getattr(ctx.params, f.name) for f in dataclasses.fields(RefineOptions)}
+        ),
     )
 
 
