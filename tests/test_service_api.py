@@ -237,6 +237,10 @@ def test_options_describe_every_stage_parameter(backend_server):
     assert params[("toy_a", "factor")]["help"] == "multiplies the view count"
     assert [s["name"] for s in options["stages"]][0] == "toy_a"
     assert options["limits"]["max_image_pixels"] > 0
+    # byte, count and pixel limits are integers in the JSON (1048576, not 1048576.0)
+    assert options["limits"]["max_json_bytes"] == 1 << 20
+    counts = {k: v for k, v in options["limits"].items() if k != "max_compression_ratio"}
+    assert counts and all(type(v) is int for v in counts.values()), counts
 
 
 def test_render_idempotency_key_replays_the_same_request_and_rejects_another(finished):

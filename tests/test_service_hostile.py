@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import sqlite3
 import stat
 import struct
 import tarfile
@@ -25,7 +26,7 @@ import pytest
 
 from relight.service.webhooks import WebhookUrlError, check_url
 from tests.test_engine import write_toy_bundle
-from tests.test_service_harness import Server, submit, toy_zip, wait_job, zip_dir
+from tests.test_service_harness import Server, submit, toy_zip, wait_job, wait_render, zip_dir
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -304,6 +305,44 @@ def _deep_restart(client):
     )
 
 
+def _chunked_render_json(client, ctx):
+    def body():
+        yield b'{"view": "view0", "objects": [], "pad": "'
+        for _ in range(30):
+            yield b"x" * 1000
+
+    return client.post(
+        f"/v1/jobs/{ctx['job']}/renders",
+        content=body(),
+        headers={"Content-Type": "application/json"},
+    )
+
+
+def sized_photo(root: Path) -> None:
+    """The toy bundle with a 64 x 48 EXR header as its photograph (toy stages never decode it)."""
+    (root / "photos" / "view0.exr").write_bytes(exr_header(64, 48))
+
+
+def placed(on) -> dict:
+    return placement(obj={"place": {"on": on}})
+
+
+def manifest_render_place(on) -> Callable[[Path], None]:
+    def change(root: Path) -> None:
+        sized_photo(root)
+        manifest_edit(lambda m: m.update(render=placed(on)))(root)
+
+    return change
+
+
+def artifact(path: str, method: str = "GET", **headers) -> Callable:
+    def send(client: httpx.Client, ctx: dict) -> httpx.Response:
+        url = path.format(**ctx)
+        return client.request(method, url, headers=headers)
+
+    return send
+
+
 OBJ_ESCAPE = "mtllib ../../../../etc/passwd\nv 0 0 0\nf 1 1 1\n"
 # One case per line: id, category, request, expected status, text the message must name.
 # fmt: off
@@ -334,6 +373,10 @@ CASES = [
     Case("manifest-missing-file", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m.update(geometry="geometry/none.obj")))), 422, "not found in the bundle"),
     Case("manifest-dotdot-path", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m["views"][0].update(hdr="../../etc/passwd")))), 422, "escapes the bundle"),
     Case("manifest-absolute-path", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m["views"][0].update(hdr="/etc/passwd")))), 422, "absolute"),
+    Case("manifest-nan", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m["light"].update(position=[float("nan"), 0, 1])))), 422, "light.position[0]"),
+    Case("manifest-infinity", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m["light"].update(position=[0, float("inf"), 1])))), 422, "finite number"),
+    Case("manifest-1e308", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m["light"].update(position=[1e308, 0, 1])))), 422, "light.position[0]"),
+    Case("manifest-place-outside-image", "manifest", job_case(lambda: bundle_with(manifest_render_place({"view": "view0", "pixel": [500, 10]}))), 422, "outside the 64x48 image of view 'view0'"),
     Case("manifest-missing-key", "manifest", job_case(lambda: bundle_with(manifest_edit(lambda m: m.pop("known_reflectance")))), 422, "known_reflectance"),
     # images: sizes from headers, before any decoder runs
     Case("png-bomb", "image", job_case(lambda: bundle_with(write("photos/a.png", png_header(100_000, 100_000)))), 422, "decompression bomb"),
@@ -380,10 +423,14 @@ CASES = [
     Case("other-tenant-job", "auth", lambda c, ctx: ctx["bob"].get(f"/v1/jobs/{ctx['job']}"), 404, "job not found"),
     # downloads
     Case("artifact-traversal", "download", lambda c, ctx: c.get(f"/v1/jobs/{ctx['job']}/artifacts/..%2f..%2f..%2fetc%2fpasswd"), 404, "not found"),
-    Case("range-garbage", "download", lambda c, ctx: c.get(f"/v1/jobs/{ctx['job']}/artifacts/report.json", headers={"Range": "bytes=zz"}), 416, "Range"),
-    Case("range-beyond", "download", lambda c, ctx: c.get(f"/v1/jobs/{ctx['job']}/artifacts/report.json", headers={"Range": "bytes=99999999-"}), 416, "Range"),
-    Case("range-too-many", "download", lambda c, ctx: c.get(f"/v1/jobs/{ctx['job']}/artifacts/report.json", headers={"Range": "bytes=" + ",".join(f"{i}-{i}" for i in range(150))}), 416, "Range"),
-    Case("range-not-bytes", "download", lambda c, ctx: c.get(f"/v1/jobs/{ctx['job']}/artifacts/report.json", headers={"Range": "lines=1-2"}), 416, "Range"),
+    Case("range-garbage-ignored", "download", artifact("/v1/jobs/{job}/artifacts/report.json", Range="bytes=zz"), 200, "application/json"),
+    Case("range-reversed-ignored", "download", artifact("/v1/jobs/{job}/artifacts/report.json", Range="bytes=5-2"), 200, "application/json"),
+    Case("range-not-bytes-ignored", "download", artifact("/v1/jobs/{job}/artifacts/report.json", Range="lines=1-2"), 200, "application/json"),
+    Case("range-beyond", "download", artifact("/v1/jobs/{job}/artifacts/report.json", Range="bytes=99999999-"), 416, "Range"),
+    Case("range-too-many", "download", artifact("/v1/jobs/{job}/artifacts/report.json", Range="bytes=" + ",".join(f"{i}-{i}" for i in range(150))), 416, "Range"),
+    Case("head-artifact", "download", artifact("/v1/jobs/{job}/artifacts/report.json", "HEAD"), 200, "application/json"),
+    Case("head-render-image", "download", artifact("/v1/jobs/{job}/renders/{render}/image", "HEAD"), 404, ""),
+    Case("failed-render-image", "download", artifact("/v1/jobs/{job}/renders/{failed_render}/image"), 409, "render failed"),
     # renders
     Case("render-bad-albedo", "render", render_case(placement(obj={"albedo": [2, 0, 0]})), 422, "albedo"),
     Case("render-too-many-objects", "render", render_case({"view": "view0", "objects": [dict(placement()["objects"][0], name=f"o{i}") for i in range(5)]}), 422, "limit 4"),
@@ -394,10 +441,18 @@ CASES = [
     Case("render-too-deep", "render", render_case(content=nested(40), headers={"Content-Type": "application/json"}), 400, "nested deeper"),
     Case("render-wrong-type", "render", render_case(content=b"x", headers={"Content-Type": "text/plain"}), 415, "application/json"),
     Case("render-no-placement", "render", render_case(data={"other": "x"}, files={"meshes": ("x.obj", b"v 0 0 0")}), 422, "placement"),
+    Case("render-json-over-json-limit", "render", render_case(dict(placement(), pad="x" * 30_000)), 413, "limit of 20000"),
+    Case("render-json-chunked-over-limit", "render", _chunked_render_json, 413, "limit of 20000"),
+    Case("render-nan", "render", render_case(content=json.dumps(placed([0.5, float("nan"), 0.0])), headers={"Content-Type": "application/json"}), 422, "render.objects.0.place.on"),
+    Case("render-infinity-transform", "render", render_case(content=json.dumps(placement(obj={"transform": [[1, 0, 0, float("inf")], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]})), headers={"Content-Type": "application/json"}), 422, "finite number"),
+    Case("render-1e308", "render", render_case(placement(obj={"place": {"on": [1e308, 0, 0]}})), 422, "less than or equal to 1000000"),
+    Case("render-offset-1e308", "render", render_case(placement(obj={"place": {"on": [0, 0, 0], "offset_m": 1e308}})), 422, "offset_m"),
+    Case("render-place-outside-image", "render", lambda c, ctx: c.post(f"/v1/jobs/{ctx['sized']}/renders", json=placed({"view": "view0", "pixel": [10, 49]})), 422, "render.objects[0].place.on.pixel"),
+    Case("render-place-unknown-view", "render", lambda c, ctx: c.post(f"/v1/jobs/{ctx['sized']}/renders", json=placed({"view": "nope", "pixel": [1, 1]})), 422, "unknown view 'nope'"),
     Case("render-failed-job", "render", lambda c, ctx: c.post(f"/v1/jobs/{ctx['failed']}/renders", json=placement()), 409, "failed"),
     # resumable uploads
     Case("upload-gap", "upload", upload_case(_upload_gap), 409, "gap"),
-    Case("upload-part-sha", "upload", upload_case(_upload_bad_part_sha), 422, "X-Part-SHA256"),
+    Case("upload-part-sha", "upload", upload_case(_upload_bad_part_sha), 422, "hash to"),
     Case("upload-beyond-size", "upload", upload_case(_upload_beyond_size), 422, "beyond the declared size"),
     Case("upload-conflict", "upload", upload_case(_upload_conflict), 409, "differ"),
     Case("upload-commit-incomplete", "upload", upload_case(_commit_incomplete), 409, "incomplete"),
@@ -419,10 +474,22 @@ def hostile_server(tmp_path_factory):
     job = wait_job(client, ok.json()["id"])
     assert job["state"] == "succeeded", job
     failed = submit(client, toy_zip(views=2), {"toy_crash": {"crash": True}})
+    sized = submit(client, bundle_with(sized_photo))
+    assert sized.status_code == 202, sized.text
+    renders = [client.post(f"/v1/jobs/{job['id']}/renders", json=placement()) for _ in range(2)]
+    for created in renders:
+        assert created.status_code == 202, created.text
+        wait_render(client, job["id"], created.json()["id"])
+    failed_render = renders[1].json()["id"]
+    with sqlite3.connect(server.data / "relight.db") as db:  # a render that failed
+        db.execute("UPDATE renders SET state = 'failed' WHERE id = ?", (failed_render,))
     ctx = {
         "url": server.url,
         "job": job["id"],
+        "render": renders[0].json()["id"],
+        "failed_render": failed_render,
         "failed": wait_job(client, failed.json()["id"])["id"],
+        "sized": wait_job(client, sized.json()["id"])["id"],
         "bob": server.client("bob"),
         "jobs_before": client.get("/v1/jobs").json()["count"],
     }
@@ -437,6 +504,15 @@ def test_hostile_input_is_a_4xx_naming_the_problem(hostile_server, case):
     _, client, ctx = hostile_server
     response = case.send(client, ctx)
     assert response.status_code == case.status, (response.status_code, response.text)
+    if case.status < 300:  # answered (a Range ignored, a HEAD): the whole file, or its headers
+        assert case.text in response.headers["content-type"], response.headers
+        assert "content-range" not in response.headers, response.headers
+        size = int(response.headers["content-length"])
+        assert size > 0 and len(response.content) == (0 if case.id.startswith("head") else size)
+        return
+    if response.request.method == "HEAD":
+        assert response.content == b""
+        return
     body = response.json()
     assert set(body) == {"detail", "problems"}, body
     message = (

@@ -1,5 +1,5 @@
 """File-level bundle checks: what the manifest names must be readable and consistent
-(images decode-able headers within the pixel limit, a COLMAP model with every view, a
+(images that decode in full within the pixel limit, a COLMAP model with every view, a
 geometry with the named polygon, object meshes). ``relight validate`` reports them all."""
 
 from __future__ import annotations
@@ -12,21 +12,26 @@ MAX_PIXELS = 64_000_000
 
 @register_bundle_check("images")
 def check_images(bundle: Bundle) -> list[Problem]:
-    from relight.core.imageio import ImageReadError, image_size
+    """Every photograph decoded in full (a damaged or truncated file, or NaN/inf pixels, is
+    refused here rather than failing a stage later); the header's size is checked first, so
+    a decompression bomb never reaches the decoder. Messages name the bundle path."""
+    from relight.core.imageio import ImageReadError, image_size, read_image
 
     problems = []
     for key, rel in bundle.manifest.referenced_files():
         if not key.startswith("views"):
             continue
+        path = bundle.path(rel)
         try:
-            size = image_size(bundle.path(rel))
+            size = image_size(path)
+            if size.width * size.height > MAX_PIXELS:
+                problems.append(
+                    Problem(key, f"{rel}: {size.width}x{size.height} exceeds {MAX_PIXELS} px")
+                )
+                continue
+            read_image(path, max_pixels=MAX_PIXELS)
         except ImageReadError as exc:
-            problems.append(Problem(key, str(exc)))
-            continue
-        if size.width * size.height > MAX_PIXELS:
-            problems.append(
-                Problem(key, f"{rel}: {size.width}x{size.height} exceeds {MAX_PIXELS} px")
-            )
+            problems.append(Problem(key, str(exc).replace(str(path), rel)))
     return problems
 
 

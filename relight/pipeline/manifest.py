@@ -31,13 +31,20 @@ def _relative_path(value: str) -> str:
 
 
 RelPath = Annotated[str, AfterValidator(_relative_path)]
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
-Pixel = Annotated[list[float], Field(min_length=2, max_length=2)]
+MAX_COORDINATE = 1e6
+"""Largest magnitude of a coordinate (metres or pixels) or transform entry: a room is metres
+across and a photograph thousands of pixels, so anything beyond is a mistake (1e308 would
+overflow the ray casting instead of failing here)."""
+Coord = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+Vec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
+Pixel = Annotated[list[Coord], Field(min_length=2, max_length=2)]
 RGB01 = Annotated[list[Annotated[float, Field(ge=0.0, le=1.0)]], Field(min_length=3, max_length=3)]
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    """Unknown keys are errors, and so are NaN and infinities (JSON ``NaN`` / ``Infinity``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class PixelPoint(_Model):
@@ -113,7 +120,11 @@ class Light(_Model):
     shadow_lines: list[ShadowLine] = []
     shadow_planes: list[ShadowPlane] = []
     extent: (
-        Annotated[list[Annotated[float, Field(ge=0.0)]], Field(min_length=3, max_length=3)] | None
+        Annotated[
+            list[Annotated[float, Field(ge=0.0, le=MAX_COORDINATE)]],
+            Field(min_length=3, max_length=3),
+        ]
+        | None
     ) = None
     """Size of the light's axis-aligned box, metres, centred on its position; a point if absent."""
 
@@ -134,12 +145,12 @@ class Place(_Model):
     """Put the object's origin ``offset_m`` above surface point ``on`` along its normal."""
 
     on: Point
-    offset_m: float = 0.0
-    yaw_deg: float = 0.0
+    offset_m: Coord = 0.0
+    yaw_deg: Annotated[float, Field(ge=-3600.0, le=3600.0)] = 0.0
 
 
 Matrix4 = Annotated[
-    list[Annotated[list[float], Field(min_length=4, max_length=4)]],
+    list[Annotated[list[Coord], Field(min_length=4, max_length=4)]],
     Field(min_length=4, max_length=4),
 ]
 
@@ -170,11 +181,11 @@ class Render(_Model):
 
 class Aruco(_Model):
     dictionary: str
-    marker_size_m: Annotated[float, Field(gt=0.0)]
+    marker_size_m: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE)]
 
 
 class ScaleDistance(_Model):
-    distance_m: Annotated[float, Field(gt=0.0)]
+    distance_m: Annotated[float, Field(gt=0.0, le=MAX_COORDINATE)]
     between: Annotated[list[Point], Field(min_length=2, max_length=2)]
 
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -50,6 +51,36 @@ class ApiError(Exception):
         self.detail = detail
         self.problems = problems or []
         self.headers = headers
+
+
+_ABSOLUTE_PATH = re.compile(r"(?<![\w.~:/-])(?:/[^\s'\"():,;<>/]+){2,}")
+_BUNDLE_ROOTS = re.compile(r"^.*?/(?:bundle|renders/[0-9a-f-]{36}|run)/")
+
+
+def relative_paths(text: str) -> str:
+    """``text`` with every absolute server path replaced by the part a client knows: the
+    path inside the bundle, render request or run (``photos/view0.exr``), else the file name.
+    Stage errors quote the files they read by absolute path; a client must never see
+    where the server keeps them."""
+
+    def shorten(match: re.Match[str]) -> str:
+        path = match.group(0)
+        inside = _BUNDLE_ROOTS.sub("", path, count=1)
+        return inside if inside != path else path.rsplit("/", 1)[-1]
+
+    return _ABSOLUTE_PATH.sub(shorten, text)
+
+
+def public_error(data: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A stored job/render error as a client may see it: server paths made relative."""
+    if data is None:
+        return None
+    problems = [
+        {"where": relative_paths(str(p.get("where", ""))), "message": relative_paths(str(m))}
+        for p in data.get("problems", [])
+        for m in [p.get("message", "")]
+    ]
+    return {"detail": relative_paths(str(data.get("detail", ""))), "problems": problems}
 
 
 def not_found(what: str) -> ApiError:

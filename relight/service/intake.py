@@ -10,7 +10,9 @@ Order (cheapest first, nothing decoded before its size is known):
 3. the manifest and the files it names (``open_bundle(deep=False)``);
 4. image sizes from headers (:mod:`relight.service.imagehdr`), mesh sizes, and mesh references
    that leave the bundle (OBJ ``mtllib``, MTL maps, glTF ``uri``);
-5. the stages' own file checks (``open_bundle(deep=True)``), which may decode images.
+5. the stages' own file checks (``open_bundle(deep=True)``), which decode every photograph
+   in full (a damaged file is refused here, naming its bundle path, not when a stage reads it);
+6. the render section's ``place.on`` pixels against its view's image size.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ from pathlib import Path, PurePosixPath
 from urllib.parse import unquote
 
 from relight.pipeline.bundle import BundleError, BundleLimits, Problem, open_bundle
-from relight.pipeline.manifest import Manifest
+from relight.pipeline.manifest import Manifest, PixelPoint
+from relight.pipeline.manifest import Render as Placement
 from relight.service.imagehdr import ImageHeaderError, image_sizes
 from relight.service.settings import Limits
 
@@ -241,6 +244,79 @@ def file_problems(root: Path, limits: Limits) -> list[Problem]:
     return problems
 
 
+def view_sizes(manifest: Manifest, root: Path) -> dict[str, tuple[int, int] | None]:
+    """Each view's (width, height) from its photograph's header (its HDR, else its first
+    bracket); None for a view whose image size cannot be read (the file checks name those)."""
+    sizes: dict[str, tuple[int, int] | None] = {}
+    for view in manifest.views:
+        rel = view.hdr or (view.exposures[0].file if view.exposures else None)
+        sizes[view.name] = None
+        try:
+            sized = image_sizes(root / rel) if rel is not None else None
+        except (ImageHeaderError, OSError):
+            continue
+        if sized is not None and sized[1]:
+            sizes[view.name] = sized[1][0]
+    return sizes
+
+
+def place_problems(
+    render: Placement, sizes: dict[str, tuple[int, int] | None], where: str = "render"
+) -> list[Problem]:
+    """Every ``place.on`` pixel outside its view's image (u in [0, width], v in [0, height],
+    the upper-left pixel's centre at (0.5, 0.5)), or in a view that does not exist."""
+    problems = []
+    for i, obj in enumerate(render.objects):
+        on = obj.place.on if obj.place is not None else None
+        if not isinstance(on, PixelPoint):
+            continue
+        key = f"{where}.objects[{i}].place.on"
+        if on.view not in sizes:
+            problems.append(Problem(f"{key}.view", f"unknown view {on.view!r}"))
+            continue
+        size = sizes[on.view]
+        if size is None:
+            continue
+        width, height = size
+        u, v = on.pixel
+        if not (0.0 <= u <= width and 0.0 <= v <= height):
+            problems.append(
+                Problem(
+                    f"{key}.pixel",
+                    f"({u}, {v}) is outside the {width}x{height} image of view {on.view!r}",
+                )
+            )
+    return problems
+
+
+def _relative_messages(problems: list[Problem], root: Path) -> list[Problem]:
+    """The problems with the bundle folder's absolute path cut from their messages, so a
+    message names ``photos/view0.exr``, never where the server keeps it."""
+    prefixes = sorted({str(root) + "/", str(root.resolve()) + "/"}, key=len, reverse=True)
+    out = []
+    for p in problems:
+        message = p.message
+        for prefix in prefixes:
+            message = message.replace(prefix, "")
+        out.append(Problem(p.where, message))
+    return out
+
+
+def _deep_checks(root: Path, limits: BundleLimits, plugins: tuple[str, ...]) -> Manifest:
+    """The stages' own file checks (which decode every photograph) and the render section's
+    ``place.on`` pixels; BundleError naming bundle paths only."""
+    try:
+        checked = open_bundle(root, limits=limits, deep=True, plugins=plugins)
+    except BundleError as exc:
+        raise BundleError(_relative_messages(exc.problems, root)) from None
+    if checked.manifest.render is not None:
+        views = view_sizes(checked.manifest, root)
+        problems = place_problems(checked.manifest.render, views)
+        if problems:
+            raise BundleError(problems)
+    return checked.manifest
+
+
 def _renamed(problem: Problem, internal: str) -> Problem:
     where = problem.where
     if where == internal:
@@ -275,11 +351,11 @@ def accept_archive(archive: Path, dest: Path, limits: Limits, plugins: tuple[str
             problems = file_problems(bundle.root, limits)
             if problems:
                 raise BundleError(problems)
-            checked = open_bundle(bundle.root, limits=blimits, deep=True, plugins=plugins)
+            manifest = _deep_checks(bundle.root, blimits, plugins)
             sizes = [p.stat().st_size for p in bundle.root.rglob("*") if p.is_file()]
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(bundle.root), str(dest))
-            return Accepted(dest, checked.manifest, len(sizes), sum(sizes), sha)
+            return Accepted(dest, manifest, len(sizes), sum(sizes), sha)
         finally:
             bundle.close()
     finally:

@@ -19,6 +19,7 @@ from relight.pipeline.executor import plugin_stages
 from relight.pipeline.runner import StageOutcome, topological_order
 from relight.service import webhooks
 from relight.service.db import Job, Render, utcnow
+from relight.service.errors import public_error
 from relight.service.settings import Settings
 
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -172,7 +173,7 @@ def claim_render(session: Session, instance: str, busy_jobs: set[str]) -> tuple[
 
 
 def webhook_data(job: Job) -> dict[str, Any]:
-    return {"job_id": job.id, "state": job.state, "error": job.error}
+    return {"job_id": job.id, "state": job.state, "error": public_error(job.error)}
 
 
 def finish_job(
@@ -217,7 +218,12 @@ def finish_render(
             job.webhook_url,
             job.webhook_secret,
             f"render.{state}",
-            {"job_id": job.id, "render_id": render.id, "state": state, "error": render.error},
+            {
+                "job_id": job.id,
+                "render_id": render.id,
+                "state": state,
+                "error": public_error(render.error),
+            },
         )
 
 

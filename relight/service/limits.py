@@ -9,6 +9,7 @@ import json
 import re
 from typing import Any
 
+import anyio.to_thread
 from fastapi import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -63,8 +64,13 @@ class LimitsMiddleware:
         self.app = app
         self.limits = limits
 
-    def _limit(self, scope: Scope) -> tuple[int, str]:
+    def _limit(self, scope: Scope, is_json: bool) -> tuple[int, str]:
+        """The byte limit of this request's body: a JSON body is bounded by
+        ``max_json_bytes`` on every route (a render request's 512 MiB are for meshes sent as
+        multipart, never for JSON that is parsed in memory)."""
         path, method = scope.get("path", ""), scope.get("method", "GET")
+        if is_json:
+            return self.limits.max_json_bytes, "the JSON request body"
         if method == "POST" and path == "/v1/jobs":
             return self.limits.max_upload_bytes, "the upload"
         if method == "PUT" and _PARTS.match(path):
@@ -77,8 +83,10 @@ class LimitsMiddleware:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        limit, what = self._limit(scope)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        content_type = headers.get("content-type", "").split(";")[0].strip().lower()
+        is_json = content_type == "application/json" or content_type.endswith("+json")
+        limit, what = self._limit(scope, is_json)
         declared = headers.get("content-length")
         if declared is not None:
             if not declared.isdigit():
@@ -87,8 +95,6 @@ class LimitsMiddleware:
             if int(declared) > limit:
                 await _reject(send, 413, f"{what} larger than the limit of {limit} bytes")
                 return
-        content_type = headers.get("content-type", "").split(";")[0].strip().lower()
-        is_json = content_type == "application/json" or content_type.endswith("+json")
         received = 0
 
         async def limited_receive() -> Message:
@@ -118,7 +124,9 @@ class LimitsMiddleware:
             more = message.get("more_body", False)
         body = b"".join(chunks)
         depth_limit = self.limits.max_json_depth
-        if json_depth(body) > depth_limit:
+        # The scan is a Python loop over up to max_json_bytes: off the event loop, so a
+        # large body never stalls the other requests.
+        if await anyio.to_thread.run_sync(json_depth, body) > depth_limit:
             await _reject(send, 400, f"JSON body nested deeper than the limit of {depth_limit}")
             return
         replayed = False

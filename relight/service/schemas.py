@@ -22,7 +22,7 @@ StageParamsIn = dict[
 class _In(BaseModel):
     """Requests: unknown keys and type coercions ("1" for 1, 0 for false) are errors."""
 
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class _Out(BaseModel):
@@ -217,7 +217,9 @@ class StageInfoPublic(_Out):
 class OptionsPublic(_Out):
     stages: list[StageInfoPublic]
     params: list[ParamPublic]
-    limits: dict[str, float]
+    limits: dict[str, int | float] = Field(
+        description="byte, count and pixel limits as integers (a ratio may be fractional)"
+    )
     retention_days: float
     executor: str
 

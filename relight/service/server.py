@@ -89,7 +89,9 @@ def openapi_document() -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["openapi"]:
-        text = json.dumps(openapi_document(), indent=1, sort_keys=True) + "\n"
+        # Keys in the app's own order: a media type map lists the one a client should
+        # pick first (application/octet-stream for a download) first.
+        text = json.dumps(openapi_document(), indent=1) + "\n"
         if len(argv) > 1:
             Path(argv[1]).write_text(text)
         else:

@@ -9,6 +9,7 @@ from sqlalchemy.orm import Session
 
 from relight.service import artifacts as artifacts_mod
 from relight.service.db import Job, Render, Upload, WebhookDelivery
+from relight.service.errors import public_error, relative_paths
 from relight.service.schemas import (
     ArtifactPublic,
     BundlePublic,
@@ -36,8 +37,8 @@ def _stages(rows: list[dict[str, Any]]) -> list[StagePublic]:
                 reason=row.get("reason") or "",
                 seconds=float(row.get("seconds") or 0.0),
                 progress=min(max(float(row.get("progress") or 0.0), 0.0), 1.0),
-                message=row.get("message") or "",
-                error=row.get("error"),
+                message=relative_paths(row.get("message") or ""),
+                error=relative_paths(row["error"]) if row.get("error") else row.get("error"),
                 figures=row.get("figures") or {},
             )
         )
@@ -45,7 +46,8 @@ def _stages(rows: list[dict[str, Any]]) -> list[StagePublic]:
 
 
 def _error(data: dict[str, Any] | None) -> ErrorPublic | None:
-    return None if data is None else ErrorPublic.model_validate(data)
+    public = public_error(data)
+    return None if public is None else ErrorPublic.model_validate(public)
 
 
 def job_public(session: Session, job: Job) -> JobPublic:

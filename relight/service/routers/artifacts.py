@@ -8,16 +8,27 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Request, Response
 from fastapi.responses import FileResponse
+from starlette.types import Receive, Scope, Send
 
+from relight.service.artifacts import MEDIA_TYPES
 from relight.service.db import Render
 from relight.service.deps import JobId, ServiceState, StateDep, TenantDep
-from relight.service.errors import ApiError, responses
+from relight.service.errors import BINARY, ApiError, responses
 from relight.service.routers.jobs import load_job
 from relight.service.schemas import ArtifactsPublic
 from relight.service.views import artifacts_public
 
 router = APIRouter(prefix="/v1/jobs/{job_id}/artifacts", tags=["artifacts"])
 MAX_RANGES = 100
+DOWNLOAD_CONTENT: dict[str, Any] = {
+    "application/octet-stream": {"schema": BINARY},
+    **{
+        kind: {"schema": {} if kind == "application/json" else BINARY}
+        for kind in sorted(set(MEDIA_TYPES.values()) - {"application/octet-stream"})
+    },
+}
+"""Every media type an artifact is sent as, each on its own (a generated client needs to
+know a download is bytes); ``application/octet-stream`` first, the type of any other file."""
 
 
 def job_files(state: ServiceState, tenant: str, job_id: str) -> list[dict[str, Any]]:
@@ -45,40 +56,60 @@ def list_artifacts(job_id: JobId, state: StateDep, tenant: TenantDep) -> Artifac
     return ArtifactsPublic(data=data, count=len(data))
 
 
-def check_range(header: str, size: int) -> None:
-    """416 unless ``header`` is a satisfiable ``bytes=`` range set."""
+def _valid_part(part: str) -> bool:
+    """One ``first-last``, ``first-`` or ``-suffix`` of digits with last >= first."""
+    start, dash, end = (x.strip() for x in part.partition("-"))
+    if not dash or (start and not start.isdigit()) or (end and not end.isdigit()):
+        return False
+    if not start:
+        return bool(end)
+    return not end or int(end) >= int(start)
+
+
+def check_range(header: str, size: int) -> bool:
+    """Whether to honour ``header`` (RFC 9110 section 14.2): False (ignore it, send the whole
+    file with 200) for a unit other than ``bytes`` or an invalid range set (``bytes=zz``,
+    ``bytes=5-2``); 416 when it is valid but no range starts inside the file, or it asks for
+    more than ``MAX_RANGES`` ranges."""
+    units, sep, spec = header.partition("=")
+    parts = [p.strip() for p in spec.split(",")]
+    if units.strip().lower() != "bytes" or not sep or not all(map(_valid_part, parts)):
+        return False
     unsatisfiable = ApiError(
         416, f"Range {header[:100]!r} not satisfiable", headers={"Content-Range": f"bytes */{size}"}
     )
-    if size == 0:
-        raise unsatisfiable
-    units, sep, spec = header.partition("=")
-    parts = [p.strip() for p in spec.split(",")]
-    if units.strip().lower() != "bytes" or not sep or not spec.strip() or len(parts) > MAX_RANGES:
+    if size == 0 or len(parts) > MAX_RANGES:
         raise unsatisfiable
     for part in parts:
-        start, dash, end = part.partition("-")
-        start, end = start.strip(), end.strip()
-        if not dash or (start and not start.isdigit()) or (end and not end.isdigit()):
+        start, _, end = (x.strip() for x in part.partition("-"))
+        if (not start and int(end) == 0) or (start and int(start) >= size):
             raise unsatisfiable
-        if not start:
-            if not end or int(end) == 0:
-                raise unsatisfiable
-        elif int(start) >= size or (end and int(end) < int(start)):
-            raise unsatisfiable
+    return True
 
 
+class _FileResponse(FileResponse):
+    """A FileResponse that can be told to ignore the request's ``Range`` header."""
+
+    def __init__(self, *args: Any, ignore_range: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.ignore_range = ignore_range
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if self.ignore_range:
+            headers = [(k, v) for k, v in scope["headers"] if k.lower() != b"range"]
+            scope = {**scope, "headers": headers}
+        await super().__call__(scope, receive, send)
+
+
+@router.head("/{name:path}", include_in_schema=False)
 @router.get(
     "/{name:path}",
     response_class=FileResponse,
     responses={
-        200: {
-            "description": "the file; ETag is its SHA-256",
-            "content": {"*/*": {}},
-        },
+        200: {"description": "the file; ETag is its SHA-256", "content": DOWNLOAD_CONTENT},
         206: {
             "description": "the requested byte range(s)",
-            "content": {"*/*": {}},
+            "content": {**DOWNLOAD_CONTENT, "multipart/byteranges": {"schema": BINARY}},
         },
         304: {"description": "not modified (If-None-Match matched)"},
         **responses(401, 404, 410, 416, 422),
@@ -110,11 +141,11 @@ def serve_file(entry: dict[str, Any], request: Request) -> Response:
             return Response(status_code=304, headers={"ETag": etag})
     size = path.stat().st_size
     range_header = request.headers.get("range")
-    if range_header is not None:
-        check_range(range_header, size)
-    return FileResponse(
+    honour = range_header is not None and check_range(range_header, size)
+    return _FileResponse(
         path,
         media_type=entry["media_type"],
         filename=path.name,
         headers={"ETag": etag, "Cache-Control": "private, no-cache"},
+        ignore_range=range_header is not None and not honour,
     )

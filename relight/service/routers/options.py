@@ -51,7 +51,7 @@ def get_options(state: StateDep, tenant: TenantDep) -> OptionsPublic:
     return OptionsPublic(
         stages=stages,
         params=params,
-        limits={k: float(v) for k, v in state.settings.limits.model_dump().items()},
+        limits=state.settings.limits.model_dump(),
         retention_days=state.settings.retention_days,
         executor=state.settings.executor.split("://")[0],
     )

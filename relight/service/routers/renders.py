@@ -23,13 +23,14 @@ from pydantic import ValidationError
 from sqlalchemy import select
 from starlette.datastructures import UploadFile
 
+from relight.pipeline.manifest import Manifest
 from relight.pipeline.manifest import Render as Placement
 from relight.service import idempotency
 from relight.service import jobs as ops
 from relight.service.db import Render
 from relight.service.deps import IdempotencyKey, JobId, RenderId, ServiceState, StateDep, TenantDep
 from relight.service.errors import BINARY, ApiError, responses, validation_problems
-from relight.service.intake import file_problems
+from relight.service.intake import file_problems, place_problems, view_sizes
 from relight.service.limits import check_json_depth
 from relight.service.routers.artifacts import serve_file
 from relight.service.routers.jobs import load_job
@@ -55,7 +56,18 @@ _MULTIPART = {
 }
 
 
-def _placement(data: Any) -> Placement:
+def _placement(raw: str | bytes, limits: Limits, where: str) -> Placement:
+    """The placement from JSON text: depth checked, parsed, the object count checked, then
+    validated (422 naming the field). Called in a worker thread: parsing and validating up
+    to ``max_json_bytes`` must not hold the event loop."""
+    data: Any = check_json_depth(raw, limits.max_json_depth, where)
+    objects = data.get("objects") if isinstance(data, dict) else None
+    if isinstance(objects, list) and len(objects) > limits.max_render_objects:
+        raise ApiError(
+            422,
+            f"{len(objects)} objects; limit {limits.max_render_objects}",
+            [("render.objects", f"at most {limits.max_render_objects}")],
+        )
     try:
         return Placement.model_validate(data)
     except ValidationError as exc:
@@ -92,6 +104,20 @@ def _check_job(state: ServiceState, tenant: str, job_id: str, placement: Placeme
     if placement.view not in views:
         raise ApiError(
             422, f"unknown view {placement.view!r}", [("render.view", f"views: {views}")]
+        )
+
+
+def _check_place(bundle: Path, placement: Placement) -> None:
+    """Every ``place.on`` pixel inside its view's photograph (422 naming the object)."""
+    if not any(obj.place is not None for obj in placement.objects):
+        return
+    manifest = Manifest.model_validate_json((bundle / "scene.json").read_bytes())
+    problems = place_problems(placement, view_sizes(manifest, bundle))
+    if problems:
+        raise ApiError(
+            422,
+            f"invalid placement: {problems[0]}",
+            [(p.where, p.message) for p in problems],
         )
 
 
@@ -157,6 +183,7 @@ def _create(
     """Check, fingerprint and commit a render request; returns (render id, replayed)."""
     _check_job(state, tenant, job_id, placement)
     folder = ops.job_dir(state.settings, job_id)
+    _check_place(folder / "bundle", placement)
     sources = _mesh_sources((folder / "bundle").resolve(), placement, uploads)
     request_sha = _request_sha(placement, sources)
     scope = {"job_id": job_id}
@@ -218,7 +245,8 @@ async def create_render(
     scratch = state.settings.data / "incoming" / f"render-{uuid.uuid4()}"
     try:
         if content_type == "application/json":
-            data = check_json_depth(await request.body(), limits.max_json_depth, "body")
+            raw: str | bytes = await request.body()
+            where = "body"
             uploads: dict[str, Path] = {}
         elif content_type == "multipart/form-data":
             form = await request.form(
@@ -229,14 +257,14 @@ async def create_render(
             text = form.get("placement")
             if not isinstance(text, str):
                 raise ApiError(422, "multipart field 'placement' (JSON text) is required")
-            data = check_json_depth(text, limits.max_json_depth, "placement")
+            raw, where = text, "placement"
             files = [f for f in form.getlist("meshes") if not isinstance(f, str)]
             if len(files) != len(form.getlist("meshes")):
                 raise ApiError(422, "'meshes' must be files", [("meshes", "not a file")])
             uploads = await run_in_threadpool(_save_uploads, files, scratch)
         else:
             raise ApiError(415, "send application/json or multipart/form-data")
-        placement = _placement(data)
+        placement = await run_in_threadpool(_placement, raw, limits, where)
         render_id, replayed = await run_in_threadpool(
             _create, state, tenant, str(job_id), placement, uploads, idempotency_key
         )
@@ -277,6 +305,7 @@ def get_render(
     return render_public(_get(state, tenant, str(job_id), str(render_id)))
 
 
+@router.head("/{render_id}/image", include_in_schema=False)
 @router.get(
     "/{render_id}/image",
     response_class=Response,
@@ -289,7 +318,7 @@ def get_render(
             },
         },
         304: {"description": "not modified (If-None-Match matched)"},
-        **responses(401, 404, 410, 416, 422),
+        **responses(401, 404, 409, 410, 416, 422),
     },
     summary="The rendered composite image",
 )
@@ -302,6 +331,8 @@ def render_image(
     format: Annotated[Literal["png", "exr"], Query()] = "png",
 ) -> Response:
     render = _get(state, tenant, str(job_id), str(render_id))
+    if render.state == "failed":
+        raise ApiError(409, "render failed; it made no image", [("state", render.state)])
     if render.state != "succeeded" or render.index is None:
         raise ApiError(404, f"render is {render.state}; no image yet")
     name = f"render_{render.index}.{format}"

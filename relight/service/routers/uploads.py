@@ -128,8 +128,12 @@ def get_upload(upload_id: UploadId, state: StateDep, tenant: TenantDep) -> Uploa
 def _write_part(
     state: ServiceState, tenant: str, upload_id: str, offset: int, digest: str, data: bytes
 ) -> UploadPublic:
-    if hashlib.sha256(data).hexdigest() != digest:
-        raise ApiError(422, "X-Part-SHA256 does not match the part's bytes", [("body", "")])
+    actual = hashlib.sha256(data).hexdigest()
+    if actual != digest:
+        why = f"the header says {digest}; the part's {len(data)} bytes hash to {actual}"
+        raise ApiError(
+            422, "X-Part-SHA256 does not match the part's bytes", [("X-Part-SHA256", why)]
+        )
     with _lock(upload_id):
         with state.db.reader() as session:
             upload = _load(session, tenant, upload_id)
