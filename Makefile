@@ -6,6 +6,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 PYTHON ?= python3
 LOCK       := requirements.lock
+TOOLS_LOCK := requirements-tools.lock
+TOOLS_VENV ?= .venv-tools
 BUILD_LOCK := requirements-build.lock
 LOCK_VENV  ?= /tmp/relight-lock-venv
 WHEEL_VENV ?= /tmp/relight-wheel-venv
@@ -14,7 +16,7 @@ DEMO_OUT ?= demo-out
 LLVM   := /usr/lib/x86_64-linux-gnu/libLLVM-19.so
 export DRJIT_LIBLLVM_PATH ?= $(wildcard $(LLVM))
 
-.PHONY: setup system-packages demo test lint typecheck format bench clean lock wheel-check
+.PHONY: setup system-packages demo test lint typecheck format bench clean lock wheel-check tools
 
 # Debian packages: libusb for Open3D, LLVM 19 for Mitsuba's fast variant (tests only).
 system-packages:
@@ -55,8 +57,18 @@ format: setup
 typecheck: setup
 	$(VENV)/bin/mypy --config-file mypy.ini relight/pipeline relight/service
 
-test: setup lint typecheck
+test: setup tools lint typecheck
 	$(VENV)/bin/pytest -q -ra
+
+# A separate venv for openapi-python-client (its httpx < 0.29 conflicts with the project's
+# lock): exactly requirements-tools.lock; tests/test_service_client.py runs it from there.
+$(TOOLS_VENV)/.installed-stamp: $(TOOLS_LOCK)
+	@test -x $(TOOLS_VENV)/bin/python || $(PYTHON) -m venv $(TOOLS_VENV)
+	$(TOOLS_VENV)/bin/python -m pip install -q --no-deps -r $(TOOLS_LOCK)
+	@$(TOOLS_VENV)/bin/python -m pip check
+	@touch $@
+
+tools: $(TOOLS_VENV)/.installed-stamp
 
 bench: setup
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
