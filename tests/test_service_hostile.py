@@ -405,6 +405,7 @@ CASES = [
     Case("params-too-deep", "request", job_case(toy_zip, params=json.loads(nested(30))), 400, "nested deeper"),
     Case("params-not-json", "request", form_case({"bundle": ("b.zip", b"x")}, {"params": "{oops"}), 422, "invalid JSON"),
     Case("params-unknown-stage", "request", job_case(toy_zip, params={"warp": {"x": 1}}), 422, "unknown stage"),
+    Case("params-infinity", "request", job_case(toy_zip, set="toy_c.seconds=inf"), 422, "finite number"),
     Case("params-out-of-range", "request", job_case(toy_zip, params={"toy_c": {"megabytes": -1}}), 422, "megabytes"),
     Case("set-malformed", "request", form_case({"bundle": ("b.zip", b"x")}, {"set": "nonsense"}), 422, "STAGE.PARAM=VALUE"),
     Case("two-files", "request", form_case([("bundle", ("a.zip", b"x")), ("bundle", ("b.zip", b"y"))]), 400, "files"),

@@ -37,9 +37,10 @@ from pydantic import BaseModel, ConfigDict
 
 
 class StageParams(BaseModel):
-    """Base of every stage's parameters: frozen, and unknown keys are an error."""
+    """Base of every stage's parameters: frozen, unknown keys are an error, and so are NaN
+    and infinities (a non-finite parameter fails a stage later, far from its cause)."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
 
 class NoParams(StageParams):
