@@ -547,14 +547,30 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     materials = json.loads((out["materials"] / "materials.json").read_text())
     assert set(materials) == set(mesh.polygon_names) | {"uncertain"}
     assert "ceiling" in materials["uncertain"]
+    # Every direction labelled, the prior and its test stated (light.json and the IES file)
+    ex = light["extrapolation"]
+    assert ex["prior"] == params.extrapolation
+    labels = ex["directions"]["labels_per_phi"]
+    assert len(labels) == len(ex["directions"]["phi_deg"])
+    assert {len(r) for r in labels} == {len(ex["directions"]["gamma_deg"])}
+    letters = set("".join(labels))
+    assert "M" in letters and "A" in letters and letters <= {"M", "S", "A"}
+    assert abs(sum(ex["solid_angle_sr"].values()) - 4 * np.pi) < 1e-6
+    if ex["symmetry"] is not None:
+        assert ex["symmetry"]["symmetry"] in ex["symmetry"]["tests"]
     # The IES file reads back and the reloadable goniometric gives the samples' intensities
     table = read_ies(out["light"] / "light.ies")
     assert table.candela.max() > 0
+    coverage = table.keywords["_RELIGHT_COVERAGE"].split("\n")
+    assert coverage[0].startswith("sr measured=") and len(coverage) == 2 + len(labels)
+    assert coverage[2] == f"C0 {labels[0]}"
+    assert table.keywords["_RELIGHT_PRIOR"].startswith(params.extrapolation)
     model = light_impl.load_light(out["light"])
     d = np.asarray([s["direction"] for s in light["samples"]])
     I = np.asarray([s["intensity"] for s in light["samples"]])
     got = model.intensity_world(d)
     assert np.median(np.abs(got - I).sum(1) / I.sum(1)) < 0.1
+    assert model.goniometric.label is not None and model.goniometric.rgb_stderr is not None
     rho = light_impl.load_materials(out["materials"], mesh.polygon_names)
     assert rho.shape == (len(mesh.polygon_names), 3) and np.isfinite(rho).all()
     logger.info("stage figures: %s", ctx.figures)

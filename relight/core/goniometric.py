@@ -52,6 +52,9 @@ LUMA_709 = np.array([0.2126, 0.7152, 0.0722])
 """Weights of linear Rec. 709 RGB giving luminance Y."""
 
 ANGLE_TOL_DEG = 1e-6
+COVERAGE_LABELS = ("measured", "symmetry", "assumed")
+"""How a fitted table's node is known: near a sample, near a sample's image under the
+luminaire's detected symmetry, or by the stated extrapolation prior alone."""
 
 
 class GoniometricError(ValueError):
@@ -195,6 +198,9 @@ class Goniometric:
     fit : FitReport or None
     pole_spread : max relative spread of the input rows at gamma = 0 and 180 over phi, which
         were replaced by their mean to keep the interpolant continuous at the poles
+    label : int8 (Ng, Np) or None: how each node's value is known, an index into
+        ``COVERAGE_LABELS`` (measured, by symmetry, assumed); None for measured tables
+    rgb_stderr : float64 (Ng, Np, 3) or None: each node's standard error, intensity units
     """
 
     gamma_deg: np.ndarray
@@ -204,6 +210,8 @@ class Goniometric:
     coverage_deg: float | None = None
     fit: FitReport | None = None
     pole_spread: float = 0.0
+    label: np.ndarray | None = None
+    rgb_stderr: np.ndarray | None = None
 
     @classmethod
     def from_table(

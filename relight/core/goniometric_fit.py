@@ -161,11 +161,13 @@ def fit_samples(
     step = float(np.max(np.diff(gamma))) if gamma.size > 1 else DEFAULT_STEP_DEG
 
     tree = cKDTree(d)
-    # Sample spacing: median angle to the nearest other sample
-    dd, _ = tree.query(d, k=2)
-    spacing = float(np.degrees(np.median(2 * np.arcsin(np.clip(dd[:, 1] / 2, 0, 1)))))
-    h = float(bandwidth_deg) if bandwidth_deg else max(1.5 * spacing, 0.5 * step)
-    cov = float(coverage_deg) if coverage_deg else max(3.0 * spacing, step)
+    if bandwidth_deg and coverage_deg:
+        h, cov = float(bandwidth_deg), float(coverage_deg)
+    else:  # Sample spacing: median angle to the nearest other sample
+        dd, _ = tree.query(d, k=2)
+        spacing = float(np.degrees(np.median(2 * np.arcsin(np.clip(dd[:, 1] / 2, 0, 1)))))
+        h = float(bandwidth_deg) if bandwidth_deg else max(1.5 * spacing, 0.5 * step)
+        cov = float(coverage_deg) if coverage_deg else max(3.0 * spacing, step)
 
     # Query the k nearest samples of every node (poles once)
     nodes = dir_from_angles(gamma[:, None], phi[None, :]).reshape(-1, 3)

@@ -16,6 +16,7 @@ import dataclasses
 import numpy as np
 
 from relight.core.goniometric import Goniometric
+from relight.core.goniometric_extrapolation import Extrapolation
 
 MIN_G = 1e-12
 """Geometric terms (1/m^2) below this count as unlit."""
@@ -40,7 +41,9 @@ class InverseOptions:
     joint_neighbours: int = 8
     outer_iterations: int = 4
     unseen_reflectance: str | float = 0.7
+    extrapolation: str = "taper"
     extrapolation_taper_deg: float = 20.0
+    extrapolation_error_growth_deg: float = 30.0
     fill_uncertainty: float = 0.3
 
 
@@ -111,6 +114,8 @@ class Reconstruction:
     roughness : relative RMS of the joint fit's intensity prediction residuals
     iterations, rho_change : outer passes run, and the last one's max relative change
     unseen_rho : (3,) the reflectance assumed for unseen polygons
+    extrapolation : how the goniometric was extended beyond the samples (the prior, the
+        symmetry test), or None
     """
 
     rho: np.ndarray
@@ -134,6 +139,7 @@ class Reconstruction:
     iterations: int
     rho_change: float
     unseen_rho: np.ndarray
+    extrapolation: Extrapolation | None = None
 
 
 class ClampCounter(dict):

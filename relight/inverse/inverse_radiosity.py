@@ -13,6 +13,9 @@ and the reflectances from the measured patch radiosities and the form factors.
 ``outer_iterations``    passes re-estimating the unseen patches' radiosity
 ``unseen_reflectance``  reflectance assumed for polygons no view shows (a number, ``known``
                         or ``mean``)
+``extrapolation``       the goniometric's prior beyond the samples (``symmetry``,
+                        ``symmetry_taper``, ``taper``) and its ``_taper_deg`` and
+                        ``_error_growth_deg``
 ``seed``                random seed of the light-box samples
 ======================  =========================================================================
 
@@ -62,11 +65,22 @@ class InverseRadiosityParams(StageParams):
     joint_neighbours: int = Field(
         8, ge=2, le=64, description="neighbours of the joint refinement's local linear fits"
     )
+    extrapolation: Literal["symmetry", "symmetry_taper", "taper"] = Field(
+        "taper",
+        description="prior beyond the samples: fill from the detected symmetry and hold the "
+        "level ('symmetry'), fill and fade ('symmetry_taper'), or fade only ('taper')",
+    )
     extrapolation_taper_deg: float = Field(
         20.0,
-        ge=0,
+        gt=0,
         le=180,
-        description="the goniometric fades to 0 over this beyond its coverage, deg",
+        description="the *taper priors fade the goniometric to 0 over this beyond coverage, deg",
+    )
+    extrapolation_error_growth_deg: float = Field(
+        30.0,
+        gt=0,
+        le=180,
+        description="an assumed direction's error reaches its value this far beyond, deg",
     )
     fill_uncertainty: float = Field(
         0.3, ge=0, le=10, description="relative error assumed for forward-filled radiosities"
@@ -76,7 +90,7 @@ class InverseRadiosityParams(StageParams):
 
 @stage(
     name="inverse_radiosity",
-    version="3",  # light.json carries the final position's uncertainty
+    version="4",  # the extrapolation prior: symmetry detection, labels, per-direction errors
     inputs={
         "patches": "patches",
         "patch_radiosity": "patch_radiosity",
@@ -146,7 +160,9 @@ def inverse_radiosity(ctx: StageContext) -> None:
         min_sample_share=prm.min_sample_share,
         min_direct_share=prm.min_direct_share,
         joint_neighbours=prm.joint_neighbours,
+        extrapolation=prm.extrapolation,
         extrapolation_taper_deg=prm.extrapolation_taper_deg,
+        extrapolation_error_growth_deg=prm.extrapolation_error_growth_deg,
         fill_uncertainty=prm.fill_uncertainty,
     )
     try:

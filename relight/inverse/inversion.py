@@ -25,8 +25,9 @@ patches (divided by the patch's :func:`free_fraction` where it is partly buried)
 5. H needs the radiosity of patches no view shows. The first pass fills an unseen patch with
    its polygon's mean measured radiosity (else every seen patch's mean); after each pass they
    are filled by a forward solve ``B_u = rho_u (E_u + F_us B_s + F_uu B_u)`` with the current
-   goniometric (it fades to 0 beyond the samples' coverage) and reflectances, unseen polygons
-   taking ``unseen_reflectance`` (flagged), and steps 1-4 repeat (``outer_iterations``).
+   goniometric (extended beyond the samples by the ``extrapolation`` prior) and reflectances,
+   unseen polygons taking ``unseen_reflectance`` (flagged), and steps 1-4 repeat
+   (``outer_iterations``).
 
 Non-physical intermediates are clamped and counted (``Reconstruction.clamped``): EQ1
 numerators ``B/rho - H < 0``, reflectances outside ``[0, max_reflectance]``. Every result has
@@ -44,7 +45,12 @@ intensity errors from the pixel noise and H's error, and the joint fit's roughne
 ``outer_iterations``        passes of steps 1-5 (4)
 ``unseen_reflectance``      a number (0.7), ``"known"`` (grey at the known reflectance's
                             mean) or ``"mean"`` (area-weighted mean of the recovered ones)
-``extrapolation_taper_deg`` the goniometric fades to 0 over this beyond coverage (20)
+``extrapolation``           the prior beyond the samples (``symmetry``: fill from the detected
+                            symmetry, hold the level beyond; ``symmetry_taper``: fill, fade
+                            beyond; ``taper``: fade only, the default; see
+                            :mod:`relight.core.goniometric_extrapolation`)
+``extrapolation_taper_deg`` the ``*taper`` priors fade to 0 over this beyond coverage (20)
+``..._error_growth_deg``    an assumed direction's error reaches its value this far out (30)
 ``fill_uncertainty``        relative error assumed for forward-filled radiosities (0.3)
 ==========================  ================================================================
 
@@ -54,6 +60,14 @@ sensitive (about 0.3 % per 1 % of reflectance when half of H comes from unseen s
 reflectances much less, the errors of I and H cancel in EQ2). The default 0.7 grey is a typical
 interior value (ceilings 0.7-0.85, walls 0.5-0.7) and the paper's own known reflectance; the
 mean of the recovered reflectances is biased low by floors, which every room photograph shows.
+
+Why ``taper`` is still the default: on the example room (a Mitsuba spot, true light) the
+``symmetry_taper`` prior lights the unseen walls as the spot does (the front wall's direct
+irradiance 20.5 against the true 18.4; the fade gave 2.4), and so exposes the 0.7 prior of
+those walls (true 0.5-0.6): the intensity samples' median error goes from 2.3 % to 4.9 %; with
+``unseen_reflectance=0.6`` it is 2.1 % (p90 2.9 %, the fade's 3.8 %). The fade's good figure is
+two errors cancelling; the switch waits for unseen reflectances that are estimated, not assumed.
+The ``symmetry`` prior (hold beyond) suits a bare bulb, not a spot (its ceiling is lit: 41 %).
 
 Modules: :mod:`relight.inverse.definitions` (options, result types, error),
 :mod:`relight.inverse.light_geometry`
@@ -71,7 +85,8 @@ import numpy as np
 
 from relight.core.artifacts.patches import Patches
 from relight.core.goniometric import Goniometric, GoniometricError
-from relight.core.goniometric_fit import beam_aligned_luminaire_from_world, fit_samples
+from relight.core.goniometric_extrapolation import Extrapolation, extrapolate
+from relight.core.goniometric_fit import beam_aligned_luminaire_from_world
 from relight.inverse.definitions import (
     MIN_G,
     ClampCounter,
@@ -91,6 +106,8 @@ FREE_FLOOR = 0.05
 """A patch's free fraction is floored at this (H of an almost buried patch stays finite)."""
 FORWARD_RHO_MAX = 0.999
 """Reflectances of the forward fill are clamped below this (the solve must converge)."""
+MIN_SYMMETRY_SAMPLES = 30
+"""Fewer intensity samples than this are not tested for symmetry (the ``taper`` prior)."""
 
 
 def _forward_fill(F, B_meas, seen, polygon, rho_poly, E):
@@ -120,15 +137,25 @@ def _unseen_prior(opts: InverseOptions, rho_known, rho_rec, area_rec) -> np.ndar
 
 
 def fit_goniometric(
-    dir_in_world: np.ndarray, I: np.ndarray, taper_deg: float = 20.0
-) -> tuple[Goniometric, np.ndarray]:
-    """The goniometric of intensity samples and its ``luminaire_from_world``.
+    dir_in_world: np.ndarray,
+    I: np.ndarray,
+    taper_deg: float = 20.0,
+    *,
+    I_err: np.ndarray | None = None,
+    prior: str = "taper",
+    error_growth_deg: float = 30.0,
+    frames: dict[str, np.ndarray] | None = None,
+) -> tuple[Goniometric, np.ndarray, Extrapolation]:
+    """The goniometric of intensity samples, its ``luminaire_from_world`` and how it was
+    extended beyond the samples (:func:`relight.core.goniometric_extrapolation.extrapolate`).
 
-    The luminaire frame puts nadir on the samples' intensity-weighted mean direction (the
-    world frame if they have no dominant axis). Beyond the samples' coverage the table fades
-    linearly to 0 over ``taper_deg``: no sample says the light shines there, and an intensity
-    carried on from the nearest samples would light surfaces (a ceiling above a downlight) it
-    never lit.
+    The luminaire frame starts with nadir on the samples' intensity-weighted mean direction
+    (the world frame if they have no dominant axis); under the ``symmetry*`` priors it is
+    refined to the detected symmetry's axis and plane, the nodes the samples' mirror images
+    reach are filled from them, and the rest either hold the nearest samples' level
+    (``symmetry``) or fade to 0 over ``taper_deg`` (``symmetry_taper``, ``taper``: no sample
+    says the light shines there). ``I_err`` (default 2 % of each sample plus 1 % of the
+    brightest) weighs the symmetry tests; ``frames`` reuses an earlier detection's frames.
     """
     try:
         luminaire_from_world = beam_aligned_luminaire_from_world(
@@ -137,15 +164,22 @@ def fit_goniometric(
     except GoniometricError:
         logger.warning("intensity samples have no dominant axis: luminaire frame = world")
         luminaire_from_world = np.eye(3)
-    d = dir_in_world @ luminaire_from_world.T
-    if len(I) < 3:  # fit_samples needs 3: repeat the first, nudged
-        pad = 3 - len(I)
-        d = np.vstack([d, d[:1] + np.array([[1e-3, 0, 0], [0, 1e-3, 0]])[:pad]])
+    if I_err is None:
+        I_err = 0.02 * np.abs(I) + 0.01 * max(float(np.abs(I).max()), 1e-30)
+    I_err = np.maximum(I_err, 1e-6 * max(float(np.abs(I).max()), 1e-30))
+    d = np.asarray(dir_in_world, dtype=np.float64)
+    if len(I) < MIN_SYMMETRY_SAMPLES:  # too few to test: fit_samples needs 3, pad if short
+        prior = "taper"
+        pad = max(3 - len(I), 0)
+        d_l = d @ luminaire_from_world.T
+        d_l = np.vstack([d_l, d_l[:1] + np.array([[1e-3, 0, 0], [0, 1e-3, 0]])[:pad]])
+        d = d_l @ luminaire_from_world
         I = np.vstack([I, np.repeat(I[:1], pad, axis=0)])
-    g = fit_samples(d, I)
-    beyond = np.maximum(g.nearest_sample_deg - g.coverage_deg, 0.0)
-    fade = np.clip(1.0 - beyond / taper_deg, 0.0, 1.0)
-    return dataclasses.replace(g, rgb=g.rgb * fade[:, :, None]), luminaire_from_world
+        I_err = np.vstack([I_err, np.repeat(I_err[:1], pad, axis=0)])
+    return extrapolate(
+        d, I, I_err, luminaire_from_world, prior, taper_deg=taper_deg,
+        error_growth_deg=error_growth_deg, frames=frames,
+    )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -166,6 +200,9 @@ class _Pass:
     luminaire_from_world: np.ndarray
     counter: ClampCounter
     rough: float | None
+    H_err: np.ndarray
+    I_err: np.ndarray
+    extrapolation: Extrapolation
 
 
 def _check_inputs(patches: Patches, B, B_stderr, seen, F, known_rho):
@@ -219,9 +256,12 @@ def _first_fill(sc: InversionInputs, B_unseen: np.ndarray | None) -> np.ndarray:
     return B_fill
 
 
-def _outer_pass(sc: InversionInputs, B_fill: np.ndarray, opts: InverseOptions) -> _Pass:
+def _outer_pass(
+    sc: InversionInputs, B_fill: np.ndarray, opts: InverseOptions, F_row_stderr, frames
+) -> _Pass:
     """Steps 1-4 with the indirect irradiance of ``B_fill``, and the goniometric of the
-    intensity samples by EQ1 with the reflectances found."""
+    intensity samples by EQ1 with the reflectances found (weighed by their errors, with the
+    symmetry frames ``frames`` of an earlier pass if given)."""
     counter = ClampCounter()  # the clamps of the last pass are reported
     B, polygon, geo = sc.B, sc.polygon, sc.geo
     H = (sc.F @ B_fill) / sc.free[:, None]
@@ -245,28 +285,36 @@ def _outer_pass(sc: InversionInputs, B_fill: np.ndarray, opts: InverseOptions) -
     rho_new[~recovered] = prior
     # Intensity samples by EQ1 with the current reflectances; the goniometric from them
     I_s = eq1_intensity(B[samples], rho_new[polygon[samples]], H[samples], geo.G[samples])
-    gonio, luminaire_from_world = fit_goniometric(
-        geo.direction[samples], I_s, opts.extrapolation_taper_deg
-    )
+    H_err = _h_error(sc, H, B_fill, F_row_stderr, opts)
+    I_err = np.sqrt((sc.B_err[samples] / rho_new[polygon[samples]]) ** 2 + H_err[samples] ** 2)
+    I_err /= geo.G[samples, None]
+    gonio, luminaire_from_world, extrapolation = fit_goniometric(
+        geo.direction[samples], I_s, opts.extrapolation_taper_deg, I_err=I_err,
+        prior=opts.extrapolation, error_growth_deg=opts.extrapolation_error_growth_deg,
+        frames=frames,
+    )  # fmt: skip
     return _Pass(
         H, rho_p, rho_new, err, done, order, samples, prior, I_s, gonio, luminaire_from_world,
-        counter, rough,
+        counter, rough, H_err, I_err, extrapolation,
     )  # fmt: skip
 
 
-def _errors(sc: InversionInputs, p: _Pass, B_fill, F_row_stderr, opts: InverseOptions):
-    """Errors of H (pixel noise, F's row error, the fill) and of the samples, and every
-    polygon's median direct share ``I G / (I G + H)``: (H_err (P, 3), I_err (S, 3), share (K,))."""
-    Ff, B_err, H, samples, geo, polygon = sc.F, sc.B_err, p.H, p.samples, sc.geo, sc.polygon
-    seen = sc.seen
-    row_err = np.zeros(len(polygon)) if F_row_stderr is None else np.asarray(F_row_stderr, float)
-    H_err = np.sqrt(
-        (Ff**2) @ (B_err**2)
+def _h_error(sc: InversionInputs, H, B_fill, F_row_stderr, opts: InverseOptions) -> np.ndarray:
+    """Error (P, 3) of H: the pixel noise, F's row error and the fill's assumed error."""
+    Ff, seen = sc.F, sc.seen
+    row_err = np.zeros(len(sc.polygon)) if F_row_stderr is None else np.asarray(F_row_stderr, float)
+    return np.sqrt(
+        (Ff**2) @ (sc.B_err**2)
         + (opts.fill_uncertainty * (Ff[:, ~seen] @ B_fill[~seen])) ** 2
         + (row_err[:, None] * H) ** 2
     )
-    I_err = np.sqrt((B_err[samples] / p.rho[polygon[samples]]) ** 2 + H_err[samples] ** 2)
-    I_err /= geo.G[samples, None]
+
+
+def _errors(sc: InversionInputs, p: _Pass):
+    """Errors of H (pixel noise, F's row error, the fill) and of the samples, and every
+    polygon's median direct share ``I G / (I G + H)``: (H_err (P, 3), I_err (S, 3), share (K,))."""
+    H, samples, geo, polygon = p.H, p.samples, sc.geo, sc.polygon
+    H_err, I_err = p.H_err, p.I_err
     direct = p.I_s * geo.G[samples, None]
     frac = (direct / np.maximum(direct + H[samples], 1e-30)).mean(axis=1)
     share = np.zeros(len(sc.names))
@@ -381,9 +429,11 @@ def reconstruct(
     names, polygon, seen, B = sc.names, sc.polygon, sc.seen, sc.B
     B_fill = _first_fill(sc, B_unseen)
     rho = np.zeros((len(names), 3))
-    rho_change, it, rough = np.inf, 0, 0.0
+    rho_change, it, rough, frames = np.inf, 0, 0.0, None
     for it in range(1, opts.outer_iterations + 1):
-        p = _outer_pass(sc, B_fill, opts)
+        p = _outer_pass(sc, B_fill, opts, F_row_stderr, frames)
+        if p.extrapolation.symmetry is not None:
+            frames = p.extrapolation.symmetry.frames
         rough = rough if p.rough is None else p.rough
         change = np.abs(p.rho - rho) / np.maximum(p.rho, 1e-6)
         rho_change, rho = float(np.max(change)), p.rho
@@ -398,7 +448,7 @@ def reconstruct(
         # Forward-fill the unseen patches with the current light and reflectances
         E = p.goniometric.intensity_world(geo.direction, p.luminaire_from_world)
         B_fill = _forward_fill(sc.F, B, seen, polygon, rho, E * geo.G[:, None])
-    H_err, I_err, share = _errors(sc, p, B_fill, F_row_stderr, opts)
+    H_err, I_err, share = _errors(sc, p)
     status, uncertain, err = _statuses(sc, p, share, opts)
     return Reconstruction(
         rho=rho, rho_stderr=err, status=status, uncertain=uncertain,
@@ -408,5 +458,5 @@ def reconstruct(
         B_filled=B_fill, H=p.H, H_stderr=H_err,
         order=tuple(names[k] for k in p.order), propagation_rho=p.rho_p, direct_share=share,
         clamped=dict(p.counter), roughness=rough, iterations=it, rho_change=rho_change,
-        unseen_rho=p.prior,
+        unseen_rho=p.prior, extrapolation=p.extrapolation,
     )  # fmt: skip

@@ -9,11 +9,15 @@ sections 2.2-2.4) and the forward stages read.
                                   ``fit`` (3D), ``image_fit`` and ``refinement``: reload with
                                   :func:`load_light_position`
 ``light/light.json``              the spec's ``light.json`` (position, fit, samples, frame) plus
-                                  ``extent``, per-sample ``stderr`` and ``patch``, ``summary``
+                                  ``extent``, per-sample ``stderr`` and ``patch``, ``summary``,
+                                  ``extrapolation`` (prior, symmetry test, per-direction
+                                  labels and relative errors)
 ``light/light.ies``               the goniometric, LM-63-2019 type C, luminance Y in the
-                                  luminaire frame
+                                  luminaire frame; ``[_RELIGHT_COVERAGE]`` labels every
+                                  direction, ``[_RELIGHT_PRIOR]`` the extrapolation prior
 ``light/goniometric.npz``         the RGB table (``gamma_deg``, ``phi_deg``, ``rgb``,
-                                  ``nearest_sample_deg``, ``coverage_deg``), ``frame``
+                                  ``nearest_sample_deg``, ``coverage_deg``, ``label``,
+                                  ``rgb_stderr``), ``frame``
                                   (``luminaire_from_world``), ``position``, ``extent``: reload
                                   with :func:`load_light`
 ``materials/materials.json``      ``{polygon: [r, g, b]}`` for every polygon (assumed values for
@@ -33,6 +37,7 @@ import numpy as np
 
 from relight.core.artifacts.json_files import read_json
 from relight.core.goniometric import Goniometric
+from relight.core.goniometric_extrapolation import Extrapolation, label_rows, label_solid_angles
 from relight.core.light import Light
 from relight.core.photometry_ies import write_ies
 from relight.pipeline.stage import StageFailure
@@ -143,8 +148,15 @@ def write_light(
             "joint_roughness": float(rec.roughness),
         },
     }
+    ex = getattr(rec, "extrapolation", None)
+    if ex is not None:
+        doc["extrapolation"] = ex.to_json(g)
     (out / "light.json").write_text(json.dumps(doc, indent=1))
-    write_ies(g, out / "light.ies", keywords={"LUMINAIRE": "reconstructed by inverse radiosity"})
+    keywords = {"LUMINAIRE": "reconstructed by inverse radiosity", **coverage_keywords(g, ex)}
+    write_ies(g, out / "light.ies", keywords=keywords)
+    extra = {} if g.label is None else {"label": g.label}
+    if g.rgb_stderr is not None:
+        extra["rgb_stderr"] = g.rgb_stderr
     np.savez(
         out / "goniometric.npz",
         gamma_deg=g.gamma_deg,
@@ -155,7 +167,31 @@ def write_light(
         frame=light.luminaire_from_world,
         position=light.position_in_world,
         extent=light.extent_m,
+        **extra,
     )
+
+
+def coverage_keywords(g: Goniometric, ex: Extrapolation | None) -> dict[str, str]:
+    """IES keywords saying how each direction of the table is known: ``_RELIGHT_PRIOR`` (the
+    extrapolation prior and the detected symmetry with its F test), ``_RELIGHT_COVERAGE`` (the
+    solid angle of each label, then one line per C plane, one letter per vertical angle: M
+    measured, S by symmetry, A assumed, on the table's own grid)."""
+    if g.label is None:
+        return {}
+    shares = label_solid_angles(g)
+    head = "sr " + " ".join(f"{k}={v:.4g}" for k, v in shares.items())
+    rows = [f"C{p:g} {r}" for p, r in zip(g.phi_deg, label_rows(g), strict=True)]
+    out = {"_RELIGHT_COVERAGE": "\n".join([head, "M=measured S=symmetry A=assumed", *rows])}
+    if ex is not None:
+        prior = ex.prior
+        if ex.symmetry is not None:
+            t = ex.symmetry.tests[ex.symmetry.symmetry]
+            prior += (
+                f" symmetry={ex.symmetry.symmetry} chi2/dof={t.chi2_per_dof:.4g} "
+                f"F={t.f_statistic:.4g} p={t.p_value:.3g}"
+            )
+        out["_RELIGHT_PRIOR"] = prior
+    return out
 
 
 def write_materials(out: Path, rec: Reconstruction, polygon_names: list[str]) -> None:
@@ -189,6 +225,8 @@ def load_light(tree: Path) -> Light:
                 d["rgb"],
                 nearest_sample_deg=d["nearest_sample_deg"],
                 coverage_deg=float(d["coverage_deg"]),
+                label=d["label"] if "label" in d.files else None,
+                rgb_stderr=d["rgb_stderr"] if "rgb_stderr" in d.files else None,
             )
             return Light(d["position"], d["extent"], gonio, d["frame"])
     except (OSError, KeyError, ValueError) as exc:
