@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from relight.core.goniometric import dir_from_angles
 from relight.core.sampling import LightSampler, stratified_triangle_points
 from relight.inverse.definitions import ClampCounter, InverseOptions, InverseRadiosityError
 from relight.inverse.inversion import reconstruct
@@ -574,3 +575,52 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     rho = light_impl.load_materials(out["materials"], mesh.polygon_names)
     assert rho.shape == (len(mesh.polygon_names), 3) and np.isfinite(rho).all()
     logger.info("stage figures: %s", ctx.figures)
+
+
+def test_example_room_symmetry_prior_refines_the_axis_and_fills(example_room: Path):
+    """The spot under the ``symmetry_taper`` prior: the symmetry test refines the luminaire
+    axis (the samples' mean direction, the default frame, is pulled off it by the walls the
+    camera sees), and the directions filled by symmetry match the spot. Measured (true light,
+    0.7 unseen prior): axis 0.3 deg off (the beam-aligned frame: 17 deg); reflectances 3.8 %
+    worst, samples 4.9 % median, worse than the fade's 2.6 % / 2.3 % because the unseen walls
+    (true 0.5-0.6) are now lit and their 0.7 prior shows (inversion.py's docstring)."""
+    truth = json.loads((example_room / "truth.json").read_text())
+    scene = json.loads((example_room / "bundle/scene.json").read_text())
+    rng = np.random.default_rng(0)
+    mesh, patches, caster, ff, measured = mitsuba_inputs(example_room, EXAMPLE_PATCH_M, rng)
+    known = scene["known_reflectance"]
+    geo = light_geometry(
+        patches, caster, truth["light_position"], measured.point_offsets, measured.points,
+        rng=rng, extent_m=scene["light"]["extent"],
+    )  # fmt: skip
+    rec = reconstruct(
+        patches, measured.B, math.pi * measured.L_stderr, measured.seen, ff.F, geo,
+        patches.polygon_names.index(known["polygon"]), np.asarray(known["rgb"], float),
+        InverseOptions(extrapolation="symmetry_taper"), F_row_stderr=ff.row_stderr,
+        free=free_fraction(patches, caster, rng=rng),
+    )  # fmt: skip
+    axis = np.asarray(truth["light_axis"], float) / np.linalg.norm(truth["light_axis"])
+    nadir = -rec.luminaire_from_world[2]
+    assert np.degrees(np.arccos(np.clip(nadir @ axis, -1, 1))) < 1.0
+    assert rec.extrapolation.symmetry.symmetry != "none"
+    g = rec.goniometric
+    gg, pp = np.meshgrid(g.gamma_deg, g.phi_deg, indexing="ij")
+    world = dir_from_angles(gg, pp).reshape(-1, 3) @ rec.luminaire_from_world
+    true = spot_truth(truth)(world)
+    label = g.label.reshape(-1)
+    beam = np.linalg.norm(true, axis=1) > 0.05 * np.linalg.norm(true, axis=1).max()
+    filled = beam & (label == 1)
+    assert filled.sum() > 50
+    rel = np.linalg.norm(g.rgb.reshape(-1, 3) - true, axis=1) / np.maximum(
+        np.linalg.norm(true, axis=1), 1e-30
+    )
+    logger.info(
+        "symmetry_taper: %s, axis %.3f deg off; filled %d in-beam nodes, median %.4f",
+        rec.extrapolation.symmetry.symmetry,
+        float(np.degrees(np.arccos(np.clip(nadir @ axis, -1, 1)))),
+        int(filled.sum()),
+        float(np.median(rel[filled])),
+    )
+    assert np.median(rel[filled]) < 0.10
+    errs, _ = check_against_truth(rec, patches, truth, "example room, symmetry_taper")
+    assert max(errs.values()) < UNSEEN_WEAK_RTOL
