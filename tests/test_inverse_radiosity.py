@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from relight.core.goniometric import dir_from_angles
 from relight.core.sampling import LightSampler, stratified_triangle_points
 from relight.inverse.definitions import ClampCounter, InverseOptions, InverseRadiosityError
 from relight.inverse.inversion import reconstruct
@@ -547,14 +548,79 @@ def test_stage_body_writes_the_spec_files(example_room: Path, tmp_path: Path):
     materials = json.loads((out["materials"] / "materials.json").read_text())
     assert set(materials) == set(mesh.polygon_names) | {"uncertain"}
     assert "ceiling" in materials["uncertain"]
+    # Every direction labelled, the prior and its test stated (light.json and the IES file)
+    ex = light["extrapolation"]
+    assert ex["prior"] == params.extrapolation
+    labels = ex["directions"]["labels_per_phi"]
+    assert len(labels) == len(ex["directions"]["phi_deg"])
+    assert {len(r) for r in labels} == {len(ex["directions"]["gamma_deg"])}
+    letters = set("".join(labels))
+    assert "M" in letters and "A" in letters and letters <= {"M", "S", "A"}
+    assert abs(sum(ex["solid_angle_sr"].values()) - 4 * np.pi) < 1e-6
+    if ex["symmetry"] is not None:
+        assert ex["symmetry"]["symmetry"] in ex["symmetry"]["tests"]
     # The IES file reads back and the reloadable goniometric gives the samples' intensities
     table = read_ies(out["light"] / "light.ies")
     assert table.candela.max() > 0
+    coverage = table.keywords["_RELIGHT_COVERAGE"].split("\n")
+    assert coverage[0].startswith("sr measured=") and len(coverage) == 2 + len(labels)
+    assert coverage[2] == f"C0 {labels[0]}"
+    assert table.keywords["_RELIGHT_PRIOR"].startswith(params.extrapolation)
     model = light_impl.load_light(out["light"])
     d = np.asarray([s["direction"] for s in light["samples"]])
     I = np.asarray([s["intensity"] for s in light["samples"]])
     got = model.intensity_world(d)
     assert np.median(np.abs(got - I).sum(1) / I.sum(1)) < 0.1
+    assert model.goniometric.label is not None and model.goniometric.rgb_stderr is not None
     rho = light_impl.load_materials(out["materials"], mesh.polygon_names)
     assert rho.shape == (len(mesh.polygon_names), 3) and np.isfinite(rho).all()
     logger.info("stage figures: %s", ctx.figures)
+
+
+def test_example_room_symmetry_prior_refines_the_axis_and_fills(example_room: Path):
+    """The spot under the ``symmetry_taper`` prior: the symmetry test refines the luminaire
+    axis (the samples' mean direction, the default frame, is pulled off it by the walls the
+    camera sees), and the directions filled by symmetry match the spot. Measured (true light,
+    0.7 unseen prior): axis 0.3 deg off (the beam-aligned frame: 17 deg); reflectances 3.8 %
+    worst, samples 4.9 % median, worse than the fade's 2.6 % / 2.3 % because the unseen walls
+    (true 0.5-0.6) are now lit and their 0.7 prior shows (inversion.py's docstring)."""
+    truth = json.loads((example_room / "truth.json").read_text())
+    scene = json.loads((example_room / "bundle/scene.json").read_text())
+    rng = np.random.default_rng(0)
+    mesh, patches, caster, ff, measured = mitsuba_inputs(example_room, EXAMPLE_PATCH_M, rng)
+    known = scene["known_reflectance"]
+    geo = light_geometry(
+        patches, caster, truth["light_position"], measured.point_offsets, measured.points,
+        rng=rng, extent_m=scene["light"]["extent"],
+    )  # fmt: skip
+    rec = reconstruct(
+        patches, measured.B, math.pi * measured.L_stderr, measured.seen, ff.F, geo,
+        patches.polygon_names.index(known["polygon"]), np.asarray(known["rgb"], float),
+        InverseOptions(extrapolation="symmetry_taper"), F_row_stderr=ff.row_stderr,
+        free=free_fraction(patches, caster, rng=rng),
+    )  # fmt: skip
+    axis = np.asarray(truth["light_axis"], float) / np.linalg.norm(truth["light_axis"])
+    nadir = -rec.luminaire_from_world[2]
+    assert np.degrees(np.arccos(np.clip(nadir @ axis, -1, 1))) < 1.0
+    assert rec.extrapolation.symmetry.symmetry != "none"
+    g = rec.goniometric
+    gg, pp = np.meshgrid(g.gamma_deg, g.phi_deg, indexing="ij")
+    world = dir_from_angles(gg, pp).reshape(-1, 3) @ rec.luminaire_from_world
+    true = spot_truth(truth)(world)
+    label = g.label.reshape(-1)
+    beam = np.linalg.norm(true, axis=1) > 0.05 * np.linalg.norm(true, axis=1).max()
+    filled = beam & (label == 1)
+    assert filled.sum() > 50
+    rel = np.linalg.norm(g.rgb.reshape(-1, 3) - true, axis=1) / np.maximum(
+        np.linalg.norm(true, axis=1), 1e-30
+    )
+    logger.info(
+        "symmetry_taper: %s, axis %.3f deg off; filled %d in-beam nodes, median %.4f",
+        rec.extrapolation.symmetry.symmetry,
+        float(np.degrees(np.arccos(np.clip(nadir @ axis, -1, 1)))),
+        int(filled.sum()),
+        float(np.median(rel[filled])),
+    )
+    assert np.median(rel[filled]) < 0.10
+    errs, _ = check_against_truth(rec, patches, truth, "example room, symmetry_taper")
+    assert max(errs.values()) < UNSEEN_WEAK_RTOL
