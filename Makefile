@@ -16,12 +16,14 @@ export DRJIT_LIBLLVM_PATH ?= $(wildcard $(LLVM))
 
 .PHONY: setup system-packages demo test lint typecheck format bench clean lock wheel-check
 
-# Debian packages: libusb for Open3D, LLVM 19 for Mitsuba's fast variant (tests only).
+# Debian packages: libusb for Open3D, LLVM 19 for Mitsuba's fast variant (tests only),
+# chromium for the web app's browser tests (tests/test_webapp.py; Playwright drives it).
 system-packages:
 	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
-	  if ! dpkg -s libusb-1.0-0 >/dev/null 2>&1 || ! dpkg -s libllvm19 >/dev/null 2>&1; then \
-	    echo "installing Debian packages: libusb-1.0-0 libllvm19"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 libllvm19 >/dev/null \
+	  if ! dpkg -s libusb-1.0-0 >/dev/null 2>&1 || ! dpkg -s libllvm19 >/dev/null 2>&1 \
+	      || ! dpkg -s chromium >/dev/null 2>&1; then \
+	    echo "installing Debian packages: libusb-1.0-0 libllvm19 chromium"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 libllvm19 chromium >/dev/null \
 	      || DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
 	  fi; \
 	elif ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \

@@ -33,7 +33,7 @@ from relight.service.auth import KeyVerifier, store_key
 from relight.service.db import Database, migrate
 from relight.service.deps import ServiceState
 from relight.service.limits import LimitsMiddleware
-from relight.service.routers import artifacts, jobs, options, renders, uploads
+from relight.service.routers import artifacts, jobs, options, renders, uploads, webapp
 from relight.service.runner import Runner
 from relight.service.schemas import ErrorPublic
 from relight.service.settings import Settings
@@ -124,6 +124,7 @@ def create_app(settings: Settings) -> FastAPI:
         description="Upload photo sets, poll jobs, fetch cached artifacts, request re-renders.",
         lifespan=lifespan,
         generate_unique_id_function=_operation_id,
+        docs_url=None,  # /docs and /redoc come from routers/webapp.py, served locally
         redoc_url=None,
     )
     errors.install(app)
@@ -133,6 +134,7 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(artifacts.router)
     app.include_router(renders.router)
     app.include_router(options.router)
+    app.include_router(webapp.router)
     app.add_middleware(LimitsMiddleware, limits=settings.limits)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
     return app
