@@ -4,6 +4,9 @@
 import { api, apiKey, setApiKey, streamEvents } from "/app/api.js";
 import { uploadBundle } from "/app/upload.js";
 import { zipStored } from "/app/zip.js";
+import {
+  annotatedManifest, currentAnnotator, openAnnotation, showProblems, showStageError,
+} from "/app/annotate-ui.js";
 
 const $ = (id) => document.getElementById(id);
 let picked = null; // {files: [{path, file}]} for a folder, or {archive: File}
@@ -70,7 +73,7 @@ function bundlePaths(items) {
   return items;
 }
 
-function pick(selection) {
+async function pick(selection) {
   picked = selection;
   $("new-error").textContent = "";
   if (selection.archive) {
@@ -81,9 +84,27 @@ function pick(selection) {
     $("picked-summary").textContent = `Folder: ${selection.files.length} files, ${bytes} bytes` +
       (manifest ? ", with scene.json." : ".");
     if (!manifest) $("new-error").textContent = "scene.json: the folder has no manifest at its top.";
+    else await openFolderManifest(selection.files);
   }
   $("picked").hidden = false;
   $("upload-start").focus();
+}
+
+async function openFolderManifest(files) {
+  const text = await files.find((it) => it.path === "scene.json").file.text();
+  let manifest;
+  try {
+    manifest = JSON.parse(text);
+  } catch (err) {
+    $("new-error").textContent = `scene.json: invalid JSON (${err.message})`;
+    return;
+  }
+  if (!Array.isArray(manifest.views) || !manifest.views.length) return;
+  try {
+    await openAnnotation(manifest, files);
+  } catch (err) {
+    $("new-error").textContent = `the photo could not be shown (${err.message})`;
+  }
 }
 
 $("pick-folder").addEventListener("change", (event) => {
@@ -130,8 +151,12 @@ zone.addEventListener("drop", async (event) => {
 async function archiveOf(selection) {
   if (selection.archive) return { blob: selection.archive, filename: selection.archive.name };
   const entries = [];
+  const manifest = annotatedManifest();
   for (const { path, file } of selection.files) {
-    entries.push({ path, bytes: new Uint8Array(await file.arrayBuffer()) });
+    const bytes = path === "scene.json" && manifest
+      ? new TextEncoder().encode(JSON.stringify(manifest, null, 2))
+      : new Uint8Array(await file.arrayBuffer());
+    entries.push({ path, bytes });
   }
   return { blob: zipStored(entries), filename: "bundle.zip" };
 }
@@ -152,6 +177,11 @@ $("upload-start").addEventListener("click", async () => {
     refreshJobs();
     watchJob(job.id);
   } catch (err) {
+    if (err.problems && err.problems.length && !picked.archive) {
+      const rest = showProblems(err.problems);
+      err.problems = rest;
+      if (!rest.length) err.message += " (shown at the annotations)";
+    }
     $("new-error").textContent = err.toText ? err.toText() : String(err);
   } finally {
     button.disabled = false;
@@ -188,6 +218,7 @@ export function showJob(job) {
     cell(row, stage.status, `status-${stage.status.replace(" ", "-")}`);
     cell(row, stage.seconds ? stage.seconds.toFixed(2) : "");
     cell(row, figuresText(stage), stage.error ? "figures error" : "figures");
+    showStageError(stage);
   }
 }
 
@@ -207,5 +238,6 @@ async function watchJob(jobId) {
   }
 }
 
+window.relightApp = { annotator: currentAnnotator };
 showKeyState();
 refreshJobs();
