@@ -5,14 +5,18 @@ with ``executable_path``: the browsers Playwright downloads are not reachable he
 is a live ``relight serve`` (tests/test_service_harness.py) with the toy stages. Every request
 the page makes is recorded by Playwright's interception and any that is not to the server's
 origin is aborted and fails the test: the app and the docs must work with no network.
-Screenshots of each step go to docs/webapp-*.png.
+Screenshots of each step are taken on every run; they go to docs/webapp-*.png when
+``RELIGHT_WEBAPP_SCREENSHOTS=docs`` (how the checked-in ones were made), else to a scratch
+folder, so that a test run leaves the checkout unchanged.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
+import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -23,7 +27,11 @@ from tests import test_service_harness as harness
 from tests.test_engine import write_toy_bundle
 
 CHROMIUM = Path("/usr/bin/chromium")
-DOCS = Path(__file__).resolve().parents[1] / "docs"
+REPO = Path(__file__).resolve().parents[1]
+SCREENSHOTS = REPO / os.environ.get(
+    "RELIGHT_WEBAPP_SCREENSHOTS", str(Path(tempfile.gettempdir()) / "relight-webapp-screenshots")
+)
+SCREENSHOTS.mkdir(parents=True, exist_ok=True)
 LAUNCH_ARGS = [
     "--headless",
     "--no-sandbox",
@@ -94,7 +102,9 @@ def page(browser: Any, server: harness.Server) -> Iterator[Page]:
 
 
 def shot(page: Page, name: str) -> None:
-    page.page.screenshot(path=str(DOCS / f"webapp-{name}.png"), full_page=True)
+    path = SCREENSHOTS / f"webapp-{name}.png"
+    page.page.screenshot(path=str(path), full_page=True)
+    assert path.stat().st_size > 10_000  # a page, not a blank
 
 
 def enter_key(page: Page, key: str = KEY) -> None:

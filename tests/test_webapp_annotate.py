@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from tests import test_service_harness as harness
 from tests.test_webapp import Page, browser, enter_key, page, server, shot  # noqa: F401 (fixtures)
@@ -177,3 +178,45 @@ def test_errors_show_at_the_annotation(page: Page, tmp_path: Path):  # noqa: F81
     # one line alone cannot fix the light: said at the annotations, not as a bare 422
     assert "too few shadow constraints" in page.page.inner_text("#annotate-error")
     shot(page, "5-annotate-errors")
+
+
+@pytest.mark.parametrize("width,height", [(1280, 800), (390, 844)])
+def test_annotating_by_keyboard_alone_on_a_phone_and_a_laptop(
+    browser,  # noqa: F811
+    server: harness.Server,  # noqa: F811
+    tmp_path: Path,
+    width: int,
+    height: int,
+):
+    tab = Page(browser, server, width, height)
+    try:
+        folder, _ = demo_without_light_annotations(tmp_path)
+        enter_key(tab)
+        tab.page.set_input_files("#pick-folder", str(folder))
+        tab.page.wait_for_selector("#annotate-photo:has-text('320×240')")
+        assert tab.page.evaluate("document.documentElement.scrollWidth") <= width
+        reached = set()
+        tab.page.focus("#annotate-view")
+        for _ in range(12):
+            tab.page.keyboard.press("Tab")
+            focused = "document.activeElement.id || document.activeElement.name"
+            reached.add(tab.page.evaluate(focused))
+        assert {"tool", "zoom-in", "zoom-out", "zoom-fit", "photo"} <= reached, reached
+        tab.page.focus("#photo")
+        start = tab.page.evaluate("window.relightApp.annotator().toPhoto(0, 0)")
+        tab.page.keyboard.press("Space")  # the keyboard cursor starts at the canvas centre
+        for _ in range(3):
+            tab.page.keyboard.press("Shift+ArrowRight")
+        tab.page.keyboard.press("+")
+        tab.page.keyboard.press("Space")
+        items = tab.page.evaluate("window.relightApp.annotator().items")
+        assert len(items) == 1 and items[0]["kind"] == "line"
+        (u0, v0), (u1, v1) = items[0]["points"]
+        zoom = tab.page.evaluate("window.relightApp.annotator().zoom")
+        assert v1 == pytest.approx(v0, abs=1e-3) and u1 - u0 == pytest.approx(
+            30 / (zoom / 1.25), rel=1e-3
+        )
+        assert u0 > start[0]
+        shot(tab, f"annotate-{width}")
+    finally:
+        tab.close()

@@ -4,6 +4,8 @@
 import { api, apiKey, setApiKey, streamEvents } from "/app/api.js";
 import { uploadBundle } from "/app/upload.js";
 import { zipStored } from "/app/zip.js";
+import { wirePlacement } from "/app/place.js";
+import { openResults } from "/app/results.js";
 import {
   annotatedManifest, currentAnnotator, openAnnotation, showProblems, showStageError,
 } from "/app/annotate-ui.js";
@@ -199,6 +201,8 @@ function figuresText(stage) {
   return [...parts, ...figures].join("; ");
 }
 
+let resultsOf = null; // the job whose results are shown
+
 export function showJob(job) {
   $("job-section").hidden = false;
   $("job-section").dataset.jobId = job.id;
@@ -220,6 +224,10 @@ export function showJob(job) {
     cell(row, figuresText(stage), stage.error ? "figures error" : "figures");
     showStageError(stage);
   }
+  if (job.state === "succeeded" && resultsOf !== job.id) {
+    resultsOf = job.id;
+    openResults(job, pickedPhotoUrl());
+  }
 }
 
 async function watchJob(jobId) {
@@ -238,6 +246,12 @@ async function watchJob(jobId) {
   }
 }
 
+function pickedPhotoUrl() {
+  const image = currentAnnotator() && currentAnnotator().image;
+  return image ? image.src : null;
+}
+
+wirePlacement();
 window.relightApp = { annotator: currentAnnotator };
 showKeyState();
 refreshJobs();
