@@ -267,3 +267,25 @@ def test_readable_and_keyboard_reachable(browser: Any, server: harness.Server, w
         shot(p, f"shell-{width}")
     finally:
         p.close()
+
+
+def test_stage_parameters_are_sent_and_a_bad_one_is_named(
+    page: Page, server: harness.Server, tmp_path: Path
+):
+    folder = _bundle_folder(tmp_path)
+    enter_key(page)
+    page.page.set_input_files("#pick-folder", str(folder))
+    page.page.click("#new-section summary")
+    page.page.fill("#job-set", "toy_a.no_such_param=3")
+    page.page.click("#upload-start")
+    page.page.wait_for_selector("#new-error:has-text('422')", timeout=30_000)
+    assert "no_such_param" in page.page.inner_text("#new-error")
+    with server.client() as client:
+        options = client.get("/v1/options").json()
+    name = next(p for p in options["params"] if p["stage"] == "toy_a")["name"]
+    page.page.fill("#job-set", f"toy_a.{name}=3")
+    page.page.click("#upload-start")
+    _wait_job_shown(page)
+    job_id = page.page.get_attribute("#job-section", "data-job-id")
+    with server.client() as client:
+        assert client.get(f"/v1/jobs/{job_id}").json()["params"]["toy_a"][name] == 3

@@ -25,10 +25,20 @@ import pytest
 
 from tests import test_service_harness as harness
 from tests.test_webapp import Page, browser, enter_key, shot  # noqa: F401 (fixtures)
-from tests.test_webapp_annotate import DEMO, annotate_light, demo_without_light_annotations
+from tests.test_webapp_annotate import (
+    DEMO,
+    annotate_light,
+    demo_without_light_annotations,
+    project,
+)
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 Image = pytest.importorskip("PIL.Image")
+FAST = [
+    "pixel_data.shadow_rays=16",
+    "form_factors.samples_near=16",
+    "rerender_check.gather_strata=3",
+]
 FLOOR_START = (80.0, 200.0)  # photo pixels on the demo room's floor, clear of the box
 FLOOR_END = (125.0, 215.0)
 
@@ -90,6 +100,40 @@ def red_centroid(png: bytes) -> np.ndarray:
     return np.array([u.mean() + 0.5, v.mean() + 0.5])
 
 
+def superseded_check(tab: Page, server: harness.Server, job_id: str) -> None:
+    """Two drags in a row, the first render's answer held back until the second is shown:
+    the late one must not replace the newer image."""
+    held: list = []
+    held_id: list[str] = []
+
+    def hold_first(route) -> None:
+        rid = route.request.url.split("?")[0].rstrip("/").split("/")[-1]
+        if route.request.method == "GET" and not held_id:
+            held_id.append(rid)
+        if route.request.method == "GET" and held_id and rid == held_id[0]:
+            held.append(route)  # answered later, after the newer render is on screen
+        else:
+            route.continue_()
+
+    tab.page.route(f"**/v1/jobs/{job_id}/renders/*", hold_first)
+    late, newest = (100.0, 205.0), (60.0, 210.0)
+    drag(tab, FLOOR_END, late)
+    while not held:
+        tab.page.wait_for_timeout(100)
+    drag(tab, late, newest)
+    newest_id, _ = shown_render(tab, newest)
+    assert newest_id != held_id[0]
+    for route in held:
+        route.continue_()
+    tab.page.unroute(f"**/v1/jobs/{job_id}/renders/*")
+    with server.client() as client:
+        assert harness.wait_render(client, job_id, held_id[0])["state"] == "succeeded"
+    tab.page.wait_for_timeout(1500)  # the late answer arrives and is dropped
+    assert tab.page.get_attribute("#place-image", "data-render-id") == newest_id
+    pixel = json.loads(tab.page.get_attribute("#place-image", "data-pixel"))
+    assert np.max(np.abs(np.subtract(pixel, newest))) < 0.5
+
+
 def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path: Path):  # noqa: F811
     tab = Page(browser, real_server, 1280, 800)
     try:
@@ -99,8 +143,14 @@ def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path
         tab.page.wait_for_selector("#annotate-photo:has-text('320×240')")
         annotate_light(tab, light)
         tab.page.fill("#job-name", "demo room, clicked")
+        tab.page.click("#new-section summary")  # stage parameters: fewer rays, a faster test
+        tab.page.fill("#job-set", "\n".join(FAST))
         tab.page.click("#upload-start")
-        tab.page.wait_for_selector("#job-state:text-is('running')", timeout=60_000)
+        tab.page.wait_for_selector(
+            "#job-state:text-matches('running|succeeded|failed'), #new-error:not(:empty)",
+            timeout=120_000,
+        )
+        assert tab.page.inner_text("#new-error") == ""
         shot(tab, "e2e-1-running")
         tab.page.wait_for_selector("#job-state:text-matches('succeeded|failed')", timeout=900_000)
         assert tab.page.inner_text("#job-state") == "succeeded", tab.page.inner_text("#job-error")
@@ -109,6 +159,8 @@ def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path
         client = real_server.client(timeout=60)
 
         # the light fitted from the clicks, against the scene's ground truth
+        params = client.get(f"/v1/jobs/{job_id}").json()["params"]
+        assert params["pixel_data"]["shadow_rays"] == 16  # the page sent the parameters
         fitted = client.get(f"/v1/jobs/{job_id}/artifacts/light.json").json()
         truth = json.loads((DEMO.parent / "truth.json").read_text())
         truth_position = np.asarray(truth["light_position"], float)
@@ -118,6 +170,15 @@ def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path
         print(f"  |error| {error_m.round(4).tolist()} m, fit std {fit_std_m.round(4).tolist()} m")
         assert np.all(error_m <= 3 * fit_std_m), (error_m, fit_std_m)
         assert fitted["fit"]["lines"] == 3 and fitted["fit"]["planes"] == 3
+        # the goniometric plot holds every measured direction; the light is marked on the photo
+        svg = tab.page.locator("#results-polar svg")
+        assert int(svg.get_attribute("data-samples")) == len(fitted["samples"])
+        light_pixel = json.loads(tab.page.get_attribute("#results-light", "data-light-pixel"))
+        assert np.allclose(light_pixel, project(fitted["position"]), atol=1e-6)
+        residuals = fitted["fit"]["residuals_m"]["lines"]
+        first_line = tab.page.locator("#annotations li[data-kind=line]").first.inner_text()
+        assert f"residual {abs(residuals[0]) * 1000:.1f} mm" in first_line.replace("-", "")
+        assert "relative error" in tab.page.inner_text("#results-check")
         shot(tab, "e2e-2-results")
 
         # drag a sphere onto the floor, then across it
@@ -142,6 +203,8 @@ def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path
             assert np.max(np.abs(np.subtract(on["pixel"], pixel))) < 0.5
             api_png = client.get(f"/v1/jobs/{job_id}/renders/{render_id}/image").content
             assert png == api_png  # the page shows exactly the API's render
+
+        superseded_check(tab, real_server, job_id)
 
         moved = red_centroid(second_png) - red_centroid(first_png)
         dragged = np.subtract(FLOOR_END, FLOOR_START)

@@ -36,7 +36,8 @@ function refresh() {
     const li = document.createElement("li");
     li.dataset.kind = it.kind;
     li.className = it.error ? "bad" : "";
-    li.append(`${KIND_NAMES[it.kind]}: ${describe(it)}`);
+    const r = annotator.residual(it);
+    li.append(`${KIND_NAMES[it.kind]}: ${describe(it)}` + (r === null ? "" : ` — residual ${(r * 1000).toFixed(1)} mm`));
     const remove = document.createElement("button");
     remove.type = "button";
     remove.textContent = "Remove";
@@ -124,6 +125,19 @@ export function showStageError(stage) {
   if (annotator && stage.name === "light_position" && stage.status === "failed") {
     $("annotate-error").textContent = `light_position: ${stage.error}`;
   }
+}
+
+/** Show the fitted light (its pixel in the annotated view) and each constraint's residual. */
+export function showFit(lightPixel, residuals) {
+  if (!annotator || !annotator.image) return;
+  annotator.fitted = { light: lightPixel, residuals: residuals || {} };
+  annotator.draw();
+  refresh();
+}
+
+/** The view being annotated ("" when none). */
+export function annotatedView() {
+  return annotator && annotator.image ? annotator.view : "";
 }
 
 /** The annotator (for the page's tests and the results view). */

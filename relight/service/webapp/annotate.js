@@ -34,6 +34,7 @@ export class Annotator {
     this.pending = [];
     this.items = []; // {kind, points: [[u, v]...], rgb?, distance_m?, error?}
     this.cursor = null; // keyboard cursor, photo coordinates
+    this.fitted = null; // {light: [u, v] | null, residuals: {lines: [m], planes: [m]}} once fitted
     this._wire();
   }
 
@@ -42,6 +43,7 @@ export class Annotator {
     this.image = image;
     this.view = view;
     this.items = [];
+    this.fitted = null;
     this.pending = [];
     this.resize();
     this.fit();
@@ -197,7 +199,8 @@ export class Annotator {
     ctx.setTransform(this.zoom, 0, 0, this.zoom, -this.origin[0] * this.zoom, -this.origin[1] * this.zoom);
     ctx.drawImage(this.image, 0, 0);
     ctx.setTransform(1, 0, 0, 1, 0, 0);
-    this.items.forEach((it, i) => this._drawItem(it, it.error ? "#ff1744" : COLOURS[it.kind], String(i + 1)));
+    this.items.forEach((it, i) => this._drawItem(it, it.error ? "#ff1744" : COLOURS[it.kind], this._label(it, i)));
+    if (this.fitted && this.fitted.light) this._drawLight(this.fitted.light);
     if (this.pending.length) this._drawItem({ kind: this.tool, points: this.pending }, "#fff", "");
     if (this.cursor) {
       const [x, y] = this.toCanvas(this.cursor);
@@ -207,6 +210,44 @@ export class Annotator {
       ctx.moveTo(x - 10, y); ctx.lineTo(x + 10, y); ctx.moveTo(x, y - 10); ctx.lineTo(x, y + 10);
       ctx.stroke();
     }
+  }
+
+  /** The residual (metres) of the n-th line or plane of the fit, if known. */
+  residual(it) {
+    if (!this.fitted || (it.kind !== "line" && it.kind !== "plane")) return null;
+    const same = this.items.filter((x) => x.kind === it.kind);
+    const list = (this.fitted.residuals || {})[it.kind === "line" ? "lines" : "planes"] || [];
+    const r = list[same.indexOf(it)];
+    return typeof r === "number" ? r : null;
+  }
+
+  _label(it, i) {
+    const r = this.residual(it);
+    return r === null ? String(i + 1) : `${i + 1}: ${(Math.abs(r) * 1000).toFixed(0)} mm`;
+  }
+
+  /** The fitted light: a star at its pixel, or at the edge it lies beyond, with an arrow. */
+  _drawLight([u, v]) {
+    const { ctx, canvas } = this;
+    let [x, y] = this.toCanvas([u, v]);
+    const inside = x >= 0 && y >= 0 && x <= canvas.width && y <= canvas.height;
+    x = Math.min(canvas.width - 12, Math.max(12, x));
+    y = Math.min(canvas.height - 12, Math.max(12, y));
+    ctx.fillStyle = "#ffd600";
+    ctx.strokeStyle = "#000";
+    ctx.beginPath();
+    for (let k = 0; k < 10; k++) {
+      const r = k % 2 ? 4 : 10;
+      const a = (Math.PI * k) / 5 - Math.PI / 2;
+      ctx.lineTo(x + r * Math.cos(a), y + r * Math.sin(a));
+    }
+    ctx.closePath();
+    ctx.fill();
+    ctx.stroke();
+    ctx.font = "bold 13px system-ui, sans-serif";
+    ctx.fillStyle = "#ffd600";
+    const text = inside ? "light" : `light (beyond the photo, at ${u.toFixed(0)}, ${v.toFixed(0)})`;
+    ctx.fillText(text, Math.min(x + 12, canvas.width - ctx.measureText(text).width - 2), y + (y < 30 ? 16 : -8));
   }
 
   _drawItem(it, colour, label) {

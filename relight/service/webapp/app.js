@@ -171,7 +171,9 @@ $("upload-start").addEventListener("click", async () => {
   $("upload").hidden = false;
   try {
     const { blob, filename } = await archiveOf(picked);
-    const job = await uploadBundle(blob, filename, $("job-name").value.trim(), (sent, total) => {
+    const set = $("job-set").value.split("\n").map((l) => l.trim()).filter(Boolean);
+    const options = { name: $("job-name").value.trim(), set };
+    const job = await uploadBundle(blob, filename, options, (sent, total) => {
       $("upload-progress").value = total ? sent / total : 1;
       $("upload-text").textContent = `${sent} / ${total} bytes`;
     });

@@ -116,7 +116,12 @@ export function openPlacement(jobId, viewName, src) {
   $("place-section").hidden = false;
   $("place-marker").hidden = true;
   at = null;
-  $("place-image").src = src;
+  const img = $("place-image");
+  img.onload = () => { // the object starts at the photo's centre, reachable from the keyboard
+    img.onload = null;
+    if (!at) moveMarker([img.naturalWidth / 2, img.naturalHeight / 2]);
+  };
+  img.src = src;
   $("place-status").textContent = "Drag the object onto a surface of the photo (or click one).";
 }
 
@@ -140,6 +145,7 @@ export function wirePlacement() {
   $("place-marker").addEventListener("keydown", (e) => {
     const step = e.shiftKey ? 10 : 1;
     const moves = { ArrowLeft: [-step, 0], ArrowRight: [step, 0], ArrowUp: [0, -step], ArrowDown: [0, step] };
+    if (e.key === "Enter" && at) { e.preventDefault(); requestRender(); return; }
     if (!moves[e.key] || !at) return;
     e.preventDefault();
     moveMarker([at[0] + moves[e.key][0], at[1] + moves[e.key][1]]);

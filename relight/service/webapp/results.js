@@ -3,7 +3,10 @@
 // the job's photograph.
 
 import { api } from "/app/api.js";
+import { annotatedView, showFit } from "/app/annotate-ui.js";
+import { parseColmap, project } from "/app/camera.js";
 import { openPlacement } from "/app/place.js";
+import { polarPlot } from "/app/polar.js";
 
 const $ = (id) => document.getElementById(id);
 
@@ -53,6 +56,14 @@ function showMaterials(materials) {
   }
 }
 
+function showCheck(errors) {
+  const lines = Object.entries(errors).map(([view, e]) =>
+    `${view}: re-rendered with the recovered light and materials, relative error ${fmt(100 * e.pixel_relative_error, 1)} % per pixel, ` +
+    `${fmt(100 * e.block_relative_error, 1)} % per block (90th percentile ${fmt(100 * e.block_p90, 1)} %), ` +
+    `Monte Carlo ±${fmt(100 * e.median_relative_stderr, 1)} %`);
+  $("results-check").textContent = lines.join("\n");
+}
+
 function showDownloads(jobId, listing) {
   const main = $("results-downloads");
   const more = $("results-downloads-more");
@@ -78,6 +89,19 @@ function showDownloads(jobId, listing) {
   }
 }
 
+/** Mark the light on the annotated photo (through the job's cameras) with the residuals. */
+async function lightOnPhoto(jobId, names, light) {
+  const view = annotatedView();
+  if (!view || !names.has("cameras/cameras.txt") || !names.has("cameras/images.txt")) return;
+  const text = async (name) => (await artifactBlob(jobId, name)).text();
+  const cams = parseColmap(await text("cameras/cameras.txt"), await text("cameras/images.txt"));
+  const cam = cams[view];
+  if (!cam) return;
+  const { pixel, inFront } = project(cam, light.position);
+  showFit(inFront ? pixel : null, (light.fit || {}).residuals_m);
+  $("results-light").dataset.lightPixel = inFront ? JSON.stringify(pixel) : "";
+}
+
 /** Show a succeeded job's results and open the placement panel on its photograph. */
 export async function openResults(job, fallbackPhoto) {
   $("results-section").hidden = false;
@@ -86,8 +110,16 @@ export async function openResults(job, fallbackPhoto) {
     const listing = (await api(`/v1/jobs/${job.id}/artifacts`)).data;
     const names = new Set(listing.map((a) => a.name));
     showDownloads(job.id, listing);
-    if (names.has("light.json")) showLight(await artifactJson(job.id, "light.json"));
+    if (names.has("light.json")) {
+      const light = await artifactJson(job.id, "light.json");
+      showLight(light);
+      if (light.samples && light.samples.length && light.frame) {
+        $("results-polar").replaceChildren(polarPlot(light));
+      }
+      await lightOnPhoto(job.id, names, light);
+    }
     if (names.has("materials.json")) showMaterials(await artifactJson(job.id, "materials.json"));
+    if (names.has("check/errors.json")) showCheck(await artifactJson(job.id, "check/errors.json"));
     const base = names.has("render_0.png")
       ? URL.createObjectURL(await artifactBlob(job.id, "render_0.png"))
       : fallbackPhoto;

@@ -42,10 +42,10 @@ async function openUpload(blob, filename, sha) {
 }
 
 /**
- * Upload `blob` as `filename` and commit it as a job named `name`; onProgress(sent, total)
- * after every part. Resolves to the job (the commit's answer).
+ * Upload `blob` as `filename` and commit it as a job with `options` ({name, set: ["STAGE.PARAM=V"]});
+ * onProgress(sent, total) after every part. Resolves to the job (the commit's answer).
  */
-export async function uploadBundle(blob, filename, name, onProgress) {
+export async function uploadBundle(blob, filename, options, onProgress) {
   const sha = await sha256Hex(await blob.arrayBuffer());
   const upload = await openUpload(blob, filename, sha);
   let offset = upload.received;
@@ -60,7 +60,10 @@ export async function uploadBundle(blob, filename, name, onProgress) {
     offset = answer.received;
     onProgress(offset, blob.size);
   }
-  const job = await api(`/v1/uploads/${upload.id}/commit`, { method: "POST", json: name ? { name } : {} });
+  const spec = {};
+  if (options.name) spec.name = options.name;
+  if (options.set && options.set.length) spec.set = options.set;
+  const job = await api(`/v1/uploads/${upload.id}/commit`, { method: "POST", json: spec });
   remember(sha, null);
   return job;
 }
