@@ -179,6 +179,8 @@ def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path
         first_line = tab.page.locator("#annotations li[data-kind=line]").first.inner_text()
         assert f"residual {abs(residuals[0]) * 1000:.1f} mm" in first_line.replace("-", "")
         assert "relative error" in tab.page.inner_text("#results-check")
+        tab.page.wait_for_selector("#results-rerender:not([hidden])")
+        assert tab.page.evaluate("document.getElementById('results-rerender').naturalWidth") == 320
         shot(tab, "e2e-2-results")
 
         # drag a sphere onto the floor, then across it

@@ -120,6 +120,11 @@ export async function openResults(job, fallbackPhoto) {
     }
     if (names.has("materials.json")) showMaterials(await artifactJson(job.id, "materials.json"));
     if (names.has("check/errors.json")) showCheck(await artifactJson(job.id, "check/errors.json"));
+    const view = job.bundle.views[0];
+    if (view && names.has(`check/${view}.png`)) {
+      $("results-rerender").src = URL.createObjectURL(await artifactBlob(job.id, `check/${view}.png`));
+      $("results-rerender").hidden = false;
+    }
     const base = names.has("render_0.png")
       ? URL.createObjectURL(await artifactBlob(job.id, "render_0.png"))
       : fallbackPhoto;
