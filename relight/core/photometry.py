@@ -253,3 +253,42 @@ def table_to_write(
     if isinstance(source, PhotometricTable):
         return source
     raise TypeError(f"{writer} takes a Goniometric or PhotometricTable, got {type(source)}")
+
+
+RELATIVE_LAMP_LUMENS = 1000.0
+"""The lamp flux relative photometry is written for: candela values per 1000 lm (cd/klm)."""
+RELATIVE_NOTE = (
+    "relative photometry: the photographs carry no radiometric calibration, so candela "
+    "values are per 1000 lm of emitted flux, not measured lumens"
+)
+"""What a file written without a calibration says of its scale (IES [OTHER], LDT lamp type)."""
+
+
+def light_table(
+    gonio: Goniometric, candela_per_unit: float | None = None, symmetry: Symmetry = "full"
+) -> PhotometricTable:
+    """The scalar table (luminance Y) a recovered light's photometric files hold.
+
+    ``candela_per_unit`` is how many candela one photo-radiance unit x m^2 is, when the
+    photographs are calibrated: the table is then absolute (cd, lumens -1 in IES). Without it
+    (the bundle format has no calibration key today) the table is *relative*: scaled to a
+    flux of :data:`RELATIVE_LAMP_LUMENS` lm, declared as that lamp's flux, and the keywords
+    ``_RELIGHT_PHOTOMETRY relative`` and ``OTHER`` say so. Either way ``_RELIGHT_UNITS``
+    (photo units x m^2 per file candela) gives the photographs' scale back, so
+    ``to_goniometric`` restores the recovered intensities. The symmetry is what the table is
+    (``full`` 0..360, or ``rotational`` for one plane) unless a fold is asked for.
+    """
+    flux_y = float(gonio.luminous_flux().value)
+    if candela_per_unit is not None:
+        if not candela_per_unit > 0:
+            raise ValueError(f"candela_per_unit must be > 0, got {candela_per_unit}")
+        table = goniometric_to_table(gonio, "Y", 1.0 / candela_per_unit, symmetry)
+        table.keywords["_RELIGHT_PHOTOMETRY"] = "absolute"
+        return table
+    if not flux_y > 0:
+        raise ValueError("the goniometric emits no light: no relative photometry to write")
+    table = goniometric_to_table(gonio, "Y", flux_y / RELATIVE_LAMP_LUMENS, symmetry)
+    table.declared_lumens = RELATIVE_LAMP_LUMENS
+    table.keywords["_RELIGHT_PHOTOMETRY"] = "relative"
+    table.keywords["OTHER"] = RELATIVE_NOTE
+    return table

@@ -30,7 +30,10 @@ Writing
 -------
 ``write_ldt(gonio_or_table, path)`` writes one value per line, intensities in cd/klm relative to
 a single lamp set whose flux is the table's own luminous flux (LORL 100 %, CFLI 1) unless the
-table came from an LDT file (its lamp sets, LORL and CFLI are kept). The downward flux
+table came from an LDT file (its lamp sets, LORL and CFLI are kept). A recovered light's table
+(:func:`relight.core.photometry.light_table`) says its scale: relative photometry in the lamp
+type (26b) and the photographs' units per candela in line 12, absolute photometry by a lamp
+count of -1. The downward flux
 fraction is computed; the ten direct ratios (utilisation factors) are written as 0. A
 ``Goniometric`` is written as luminance Y or one channel (EULUMDAT is scalar and has no
 keywords: the RGB ratios live only in the IES writer's keywords).
@@ -358,7 +361,13 @@ def _lamp_photometry(table: PhotometricTable, flux: float) -> _LampPhotometry:
             sets, sets[md.get("lamp_set", 0)].flux_lm, md["lorl_percent"], md["cfli"]
         )
     lamp_flux = flux if flux > 0 else 1000.0
-    sets = [LampSet(1, "relight reconstruction", lamp_flux, "", "", 0.0)]
+    n_lamps, lamp_type = 1, "relight reconstruction"
+    photometry = table.keywords.get("_RELIGHT_PHOTOMETRY")
+    if photometry == "relative":  # a flux the photographs cannot give: say so (26b)
+        lamp_type = "relative: uncalibrated photos"
+    elif photometry == "absolute":  # a negative lamp count marks absolute photometry
+        n_lamps, lamp_type = -1, "absolute photometry"
+    sets = [LampSet(n_lamps, lamp_type, lamp_flux, "", "", 0.0)]
     return _LampPhotometry(sets, lamp_flux, 100.0, 1.0)
 
 
@@ -390,12 +399,22 @@ def _header_rows(
         text("luminaire_name", names["luminaire_name"]),
         text("luminaire_number"),
         text("file_name", Path(path).name),
-        text("date_user"),
+        text("date_user", _scale_note(table)),
         format_number(mm("length_mm", "length_m")),
         format_number(mm("width_mm", "width_m")),
         format_number(mm("height_mm", "height_m")),
         *(format_number(md.get(k, 0.0)) for k in _HEADER[15:21]),
     ]
+
+
+def _scale_note(table: PhotometricTable) -> str:
+    """Line 12 of a written light: the photographs' scale (``_RELIGHT_UNITS``), since
+    EULUMDAT has no keywords to hold it."""
+    units = table.keywords.get("_RELIGHT_UNITS")
+    if units is None:
+        return ""
+    kind = table.keywords.get("_RELIGHT_PHOTOMETRY", "")
+    return f"relight {kind} photometry: {units} photo units m2 per cd".replace("  ", " ")
 
 
 def _lamp_rows(sets: list[LampSet]) -> list[str]:

@@ -76,7 +76,7 @@ class InverseRadiosityParams(StageParams):
 
 @stage(
     name="inverse_radiosity",
-    version="3",  # light.json carries the final position's uncertainty
+    version="4",  # light.ies relative photometry (per 1000 lm), light.ldt
     inputs={
         "patches": "patches",
         "patch_radiosity": "patch_radiosity",
@@ -92,6 +92,7 @@ class InverseRadiosityParams(StageParams):
     exports={
         "light/light.json": "light.json",
         "light/light.ies": "light.ies",
+        "light/light.ldt": "light.ldt",
         "materials/materials.json": "materials.json",
     },
 )

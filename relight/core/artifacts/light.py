@@ -11,7 +11,8 @@ sections 2.2-2.4) and the forward stages read.
 ``light/light.json``              the spec's ``light.json`` (position, fit, samples, frame) plus
                                   ``extent``, per-sample ``stderr`` and ``patch``, ``summary``
 ``light/light.ies``               the goniometric, LM-63-2019 type C, luminance Y in the
-                                  luminaire frame
+                                  luminaire frame, relative photometry (per 1000 lm)
+``light/light.ldt``               the same table as EULUMDAT (cd/klm, Isym 0 or 1)
 ``light/goniometric.npz``         the RGB table (``gamma_deg``, ``phi_deg``, ``rgb``,
                                   ``nearest_sample_deg``, ``coverage_deg``), ``frame``
                                   (``luminaire_from_world``), ``position``, ``extent``: reload
@@ -34,7 +35,9 @@ import numpy as np
 from relight.core.artifacts.json_files import read_json
 from relight.core.goniometric import Goniometric
 from relight.core.light import Light
+from relight.core.photometry import light_table
 from relight.core.photometry_ies import write_ies
+from relight.core.photometry_ldt import write_ldt
 from relight.pipeline.stage import StageFailure
 
 if TYPE_CHECKING:
@@ -144,7 +147,7 @@ def write_light(
         },
     }
     (out / "light.json").write_text(json.dumps(doc, indent=1))
-    write_ies(g, out / "light.ies", keywords={"LUMINAIRE": "reconstructed by inverse radiosity"})
+    write_photometric_files(out, g)
     np.savez(
         out / "goniometric.npz",
         gamma_deg=g.gamma_deg,
@@ -156,6 +159,20 @@ def write_light(
         position=light.position_in_world,
         extent=light.extent_m,
     )
+
+
+def write_photometric_files(
+    out: Path, gonio: Goniometric, candela_per_unit: float | None = None
+) -> None:
+    """``light.ies`` (LM-63-2019) and ``light.ldt`` (EULUMDAT) of a recovered goniometric, for
+    lighting software: luminance Y in the luminaire frame, relative photometry (per 1000 lm,
+    said so in both files) unless ``candela_per_unit`` calibrates the photographs -- the
+    bundle format has no such key, so the stage writes relative files
+    (:func:`relight.core.photometry.light_table`)."""
+    table = light_table(gonio, candela_per_unit)
+    name = {"LUMINAIRE": "reconstructed by inverse radiosity"}
+    write_ies(table, Path(out) / "light.ies", keywords=name)
+    write_ldt(table, Path(out) / "light.ldt", luminaire_name=name["LUMINAIRE"])
 
 
 def write_materials(out: Path, rec: Reconstruction, polygon_names: list[str]) -> None:
