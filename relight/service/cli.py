@@ -5,6 +5,8 @@
     relight run BUNDLE --out DIR       the whole DAG; writes what the bundle spec says
     relight render RUN_DIR --placement FILE
                                        a new insertion from a finished run (upstream cached)
+    relight export {usd,blender} RUN_DIR [--out DIR]
+                                       the room as a USD stage or a Blender script
     relight schema                     the JSON Schema of scene.json
     relight serve                      the REST service
 
@@ -25,6 +27,7 @@ from typing import Any
 
 from relight.pipeline.bundle import BundleError, open_bundle
 from relight.pipeline.executor import load_plugins, make_executor, plugin_stages
+from relight.pipeline.export_run import export_run
 from relight.pipeline.manifest import Manifest
 from relight.pipeline.params import ParamError, describe_params, parse_overrides, resolve_params
 from relight.pipeline.runner import RunResult, StageOutcome
@@ -135,6 +138,17 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0 if result.ok else EXIT_FAILED
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    executor = make_executor(args.executor, Progress().stage_progress, workers=args.workers)
+    out = args.out or args.run_dir / "export"
+    try:
+        written = export_run(args.run_dir, args.format, out, executor)
+    finally:
+        executor.shutdown()
+    print(f"{args.format} export in {out.resolve()}: {', '.join(p.name for p in written)}")
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     print(json.dumps(Manifest.model_json_schema(), indent=1))
     return 0
@@ -189,6 +203,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--placement", type=Path, required=True, help="JSON: the render section")
     execution(p)  # the run's store and parameters are those of RUN_DIR
     p.set_defaults(func=cmd_render)
+    p = sub.add_parser("export", help="the room of a finished run for Blender or USD tools")
+    p.add_argument("format", choices=("usd", "blender"))
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="folder (default RUN_DIR/export)")
+    execution(p)
+    p.set_defaults(func=cmd_export)
     p = sub.add_parser("schema", help="print the JSON Schema of scene.json")
     p.set_defaults(func=cmd_schema)
     p = sub.add_parser("options", help="list every stage parameter")
