@@ -14,7 +14,7 @@ DEMO_OUT ?= demo-out
 LLVM   := /usr/lib/x86_64-linux-gnu/libLLVM-19.so
 export DRJIT_LIBLLVM_PATH ?= $(wildcard $(LLVM))
 
-.PHONY: setup system-packages demo test lint typecheck format bench clean lock wheel-check
+.PHONY: setup system-packages demo test lint typecheck format bench clean lock wheel-check bpy-setup
 
 # Debian packages: libusb for Open3D, LLVM 19 for Mitsuba's fast variant (tests only).
 system-packages:
@@ -39,6 +39,17 @@ $(STAMP): pyproject.toml $(LOCK) $(BUILD_LOCK)
 	@touch $(STAMP)
 
 setup: $(STAMP)
+
+# Blender's bpy module for tests/test_blender_render.py, in its own venv (it pins numpy < 2);
+# the test skips without it. About 400 MB.
+BPY_VENV ?= .venv-bpy
+BPY_LOCK := requirements-bpy.lock
+bpy-setup: $(BPY_VENV)/.installed-stamp
+$(BPY_VENV)/.installed-stamp: $(BPY_LOCK)
+	@test -x $(BPY_VENV)/bin/python || $(PYTHON) -m venv $(BPY_VENV)
+	$(BPY_VENV)/bin/python -m pip install -q --no-deps -r $(BPY_LOCK)
+	$(BPY_VENV)/bin/python -c "import bpy; print('bpy', bpy.app.version_string)"
+	@touch $@
 
 demo: setup
 	@$(VENV)/bin/relight run examples/demo-room/bundle --out $(DEMO_OUT) --cache $(DEMO_OUT)/.cache; \

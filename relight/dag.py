@@ -12,6 +12,7 @@ from relight.capture import reconstruct_cameras as _reconstruct_cameras  # noqa:
 from relight.capture import reconstruct_geometry as _reconstruct_geometry  # noqa: F401
 from relight.core import bundle_checks as _bundle_checks  # noqa: F401
 from relight.core import export_scene as _export_scene  # noqa: F401
+from relight.core import plot_results as _plot_results  # noqa: F401
 from relight.insertion import insert_objects as _insert_objects  # noqa: F401
 from relight.insertion import pixel_data as _pixel_data  # noqa: F401
 from relight.inverse import inverse_radiosity as _inverse_radiosity  # noqa: F401

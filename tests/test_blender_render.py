@@ -1,0 +1,88 @@
+"""The exported Blender script rendered by Cycles (``bpy``, in its own environment because it
+pins numpy < 2: ``make bpy-setup`` makes ``.venv-bpy``, or ``RELIGHT_BPY_PYTHON`` names an
+interpreter that has ``bpy``) against the photograph (rendered by Mitsuba 3, an independent
+renderer): 8x8-pixel block means on the directly lit surfaces, no scale fitted.
+
+The scene is the example room as truth.json gives it, written by our exporter: this checks the
+export (units, IES re-indexing, light and camera placement), not the reconstruction. The
+measured numbers on a reconstructed room are in docs/exports.md.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from relight.core.export.blender_script import write_blender_script
+from relight.core.imageio import read_image
+from tests.export_scenes import truth_scene
+
+REPO = Path(__file__).resolve().parents[1]
+BLOCK_PX = 8
+BLOCK_RTOL = 0.03  # the issue's 3 % per block
+SAMPLES = 32  # per pixel: Cycles' noise in an 8x8 block (of 2x2-averaged pixels) stays < 1 %
+
+
+def _bpy_python() -> str:
+    candidates = [os.environ.get("RELIGHT_BPY_PYTHON"), str(REPO / ".venv-bpy" / "bin" / "python")]
+    for c in candidates:
+        if c and Path(c).is_file():
+            return c
+    pytest.skip("no Python with bpy: run make bpy-setup (or set RELIGHT_BPY_PYTHON)")
+
+
+def _directly_lit(scene, truth: dict, width: int, height: int, scale: int) -> np.ndarray:
+    """bool (H, W) at the render's resolution: the pixel's surface point is inside the spot's
+    full beam and sees the light (the ceiling and upper walls get indirect light only)."""
+    from relight.transport.raycast import RayCaster
+
+    cam = scene.cameras["view0"]
+    caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    w, h = width // scale, height // scale
+    u, v = np.meshgrid((np.arange(w) + 0.5) * scale, (np.arange(h) + 0.5) * scale)
+    o, d = cam.pixel_rays(np.stack([u.ravel(), v.ravel()], axis=1))
+    hits = caster.intersect(o, d)
+    p = o + d * hits.t[:, None]
+    to_light = np.asarray(truth["light_position"]) - p
+    dist = np.linalg.norm(to_light, axis=1)
+    axis = np.asarray(truth["light_axis"])
+    in_beam = (-to_light / dist[:, None]) @ axis > np.cos(np.radians(truth["beam_deg"]))
+    seen = ~caster.occluded(p + 1e-4 * to_light / dist[:, None], to_light, tfar=dist - 2e-3)
+    return (np.isfinite(hits.t) & in_beam & seen).reshape(h, w)
+
+
+def _blocks(img: np.ndarray) -> np.ndarray:
+    h, w = img.shape[0] // BLOCK_PX * BLOCK_PX, img.shape[1] // BLOCK_PX * BLOCK_PX
+    return img[:h, :w].reshape(h // BLOCK_PX, BLOCK_PX, w // BLOCK_PX, BLOCK_PX, -1).mean((1, 3))
+
+
+def test_exported_room_renders_the_photograph(example_room: Path, tmp_path: Path):
+    python = _bpy_python()
+    truth = json.loads((example_room / "truth.json").read_text())
+    scene = truth_scene(example_room)
+    write_blender_script(scene, tmp_path / "blender_scene.py", SAMPLES)
+    out = tmp_path / "render.exr"
+    args = ["--render", "view0", str(out), "--samples", str(SAMPLES), "--scale", "50"]
+    proc = subprocess.run(
+        [python, str(tmp_path / "blender_scene.py"), *args, "--no-objects"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0 and out.is_file(), proc.stderr[-2000:]
+    render = np.asarray(read_image(out))[..., :3]
+    photo = np.asarray(read_image(example_room / "bundle" / "photos" / "view0.exr"))[..., :3]
+    h, w = render.shape[:2]
+    photo = photo[: 2 * h, : 2 * w].reshape(h, 2, w, 2, 3).mean((1, 3))  # the render is 50 %
+    lit = _directly_lit(scene, truth, 2 * w, 2 * h, 2)
+    lit_blocks = _blocks(lit[:, :, None].astype(float))[:, :, 0] == 1.0  # wholly lit
+    luma = np.array([0.2126, 0.7152, 0.0722])
+    rel = (_blocks(render) @ luma)[lit_blocks] / (_blocks(photo) @ luma)[lit_blocks] - 1.0
+    assert lit_blocks.sum() >= 40, "too few lit blocks to judge"
+    worst = np.abs(rel).max()
+    print(f"{lit_blocks.sum()} lit blocks: median {np.median(rel):+.4f}, max |rel| {worst:.4f}")
+    assert np.abs(np.median(rel)) < 0.005  # no scale left to fit
+    assert np.abs(rel).max() < BLOCK_RTOL
