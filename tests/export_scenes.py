@@ -39,3 +39,27 @@ def truth_scene(example_room: Path, asymmetry: float = 0.0, tilt_x_hint=None) ->
     frame = beam_aligned_luminaire_from_world(np.asarray([truth["light_axis"]]), x_hint=tilt_x_hint)
     light = Light.make(truth["light_position"], None, truth_spot(truth, asymmetry=asymmetry), frame)
     return load_export_scene(mesh, rho, light, load_cameras(bundle / "cameras"))
+
+
+def mitsuba_spot_scene(root: Path, step_deg: float = 0.5) -> ExportScene:
+    """A scene rendered by :mod:`examples.mitsuba_scene` (e.g. the ``asym-room`` preset: a
+    tilted, textured, coloured spot) as its truth.json gives it: the spot's exact profile
+    (:class:`examples.spot_profile.SpotGeometry`) tabulated in a luminaire frame whose nadir
+    is the spot's axis (rows x, -y, -z of the spot frame)."""
+    from examples.spot_profile import SpotGeometry
+
+    truth = json.loads((root / "truth.json").read_text())
+    spot = SpotGeometry.from_truth(truth)
+    rows = spot.frame_rows * np.array([[1.0], [-1.0], [-1.0]])
+    g = np.arange(0.0, 180.0 + step_deg / 2, step_deg)
+    p = np.arange(0.0, 360.0, step_deg)
+    gg, pp = np.meshgrid(np.radians(g), np.radians(p), indexing="ij")
+    d_lum = np.stack([np.sin(gg) * np.cos(pp), np.sin(gg) * np.sin(pp), -np.cos(gg)], axis=-1)
+    rgb = spot.intensity_rgb(d_lum.reshape(-1, 3) @ rows).reshape(g.size, p.size, 3)
+    gonio = Goniometric.from_table(g, p, rgb)
+    bundle = root / "bundle"
+    mesh = load_polygon_mesh(bundle / "geometry" / "scene.obj")
+    refl = truth["reflectances"]
+    rho = np.asarray([refl[n] for n in mesh.polygon_names], float)
+    light = Light.make(truth["light_position"], None, gonio, rows)
+    return load_export_scene(mesh, rho, light, load_cameras(bundle / "cameras"))

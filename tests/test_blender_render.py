@@ -41,13 +41,13 @@ def _directly_lit(scene, truth: dict, width: int, height: int, scale: int) -> np
     full beam and sees the light (the ceiling and upper walls get indirect light only)."""
     from relight.transport.raycast import RayCaster
 
-    cam = scene.cameras["view0"]
+    cam = next(iter(scene.cameras.values()))
     caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
     w, h = width // scale, height // scale
     u, v = np.meshgrid((np.arange(w) + 0.5) * scale, (np.arange(h) + 0.5) * scale)
     o, d = cam.pixel_rays(np.stack([u.ravel(), v.ravel()], axis=1))
     hits = caster.intersect(o, d)
-    p = o + d * hits.t[:, None]
+    p = o + d * np.where(np.isfinite(hits.t), hits.t, 0.0)[:, None]
     to_light = np.asarray(truth["light_position"]) - p
     dist = np.linalg.norm(to_light, axis=1)
     axis = np.asarray(truth["light_axis"])
@@ -61,20 +61,21 @@ def _blocks(img: np.ndarray) -> np.ndarray:
     return img[:h, :w].reshape(h // BLOCK_PX, BLOCK_PX, w // BLOCK_PX, BLOCK_PX, -1).mean((1, 3))
 
 
-def test_exported_room_renders_the_photograph(example_room: Path, tmp_path: Path):
+def _render_and_compare(scene, truth: dict, photo_path: Path, tmp_path: Path) -> np.ndarray:
+    """Export ``scene``, render its first view with Cycles at half resolution and return the
+    relative error of every wholly, directly lit 8x8 block of the photograph's luminance."""
     python = _bpy_python()
-    truth = json.loads((example_room / "truth.json").read_text())
-    scene = truth_scene(example_room)
+    view = next(iter(scene.cameras))
     write_blender_script(scene, tmp_path / "blender_scene.py", SAMPLES)
     out = tmp_path / "render.exr"
-    args = ["--render", "view0", str(out), "--samples", str(SAMPLES), "--scale", "50"]
+    args = ["--render", view, str(out), "--samples", str(SAMPLES), "--scale", "50"]
     proc = subprocess.run(
         [python, str(tmp_path / "blender_scene.py"), *args, "--no-objects"],
         capture_output=True, text=True, timeout=600, cwd=tmp_path,
     )  # fmt: skip
     assert proc.returncode == 0 and out.is_file(), proc.stderr[-2000:]
     render = np.asarray(read_image(out))[..., :3]
-    photo = np.asarray(read_image(example_room / "bundle" / "photos" / "view0.exr"))[..., :3]
+    photo = np.asarray(read_image(photo_path))[..., :3]
     h, w = render.shape[:2]
     photo = photo[: 2 * h, : 2 * w].reshape(h, 2, w, 2, 3).mean((1, 3))  # the render is 50 %
     lit = _directly_lit(scene, truth, 2 * w, 2 * h, 2)
@@ -84,5 +85,27 @@ def test_exported_room_renders_the_photograph(example_room: Path, tmp_path: Path
     assert lit_blocks.sum() >= 40, "too few lit blocks to judge"
     worst = np.abs(rel).max()
     print(f"{lit_blocks.sum()} lit blocks: median {np.median(rel):+.4f}, max |rel| {worst:.4f}")
+    return rel
+
+
+def test_exported_room_renders_the_photograph(example_room: Path, tmp_path: Path):
+    truth = json.loads((example_room / "truth.json").read_text())
+    photo = example_room / "bundle" / "photos" / "view0.exr"
+    rel = _render_and_compare(truth_scene(example_room), truth, photo, tmp_path)
     assert np.abs(np.median(rel)) < 0.005  # no scale left to fit
+    assert np.abs(rel).max() < BLOCK_RTOL
+
+
+def test_asymmetric_tilted_light_renders_the_photograph(tmp_path: Path):
+    """The ``asym-room`` preset: a spot tilted 30 degrees off nadir with a projected texture
+    (a lobe off-axis, brighter towards one side, coloured): what the Cycles convention gets
+    wrong when the LM-63 file is used as is."""
+    from tests.export_scenes import mitsuba_spot_scene
+    from tests.scenes import render_scene
+
+    root = render_scene("asym-room", tmp_path / "asym", spp=64, brackets=False)
+    truth = json.loads((root / "truth.json").read_text())
+    photo = root / "bundle" / "photos" / "view0.exr"
+    rel = _render_and_compare(mitsuba_spot_scene(root), truth, photo, tmp_path)
+    assert np.abs(np.median(rel)) < 0.01
     assert np.abs(rel).max() < BLOCK_RTOL
