@@ -109,3 +109,44 @@ def test_asymmetric_tilted_light_renders_the_photograph(tmp_path: Path):
     rel = _render_and_compare(mitsuba_spot_scene(root), truth, photo, tmp_path)
     assert np.abs(np.median(rel)) < 0.01
     assert np.abs(rel).max() < BLOCK_RTOL
+
+
+def vendor_texture(cutoff_deg: float, size: int = 64) -> np.ndarray:
+    """A real asymmetric luminaire (RAB ``flood_2.1.IES``, a type B floodlight) as the
+    projected texture of a Mitsuba spot aimed along its nadir: texel (row v, column u) holds
+    the vendor's candela toward the texel's direction (luminaire x = spot x, y = -spot y),
+    scaled to a maximum of 1; directions beyond the cutoff are dark in any case."""
+    from relight.core.photometry_ies import read_ies
+
+    phot = REPO.parent / "shared" / "data" / "photometry" / "ies_rab_echowuzangye"
+    vendor = read_ies(phot / "flood_2.1.IES").to_goniometric(units_per_candela=1.0)
+    t = np.tan(np.radians(cutoff_deg))
+    c = (np.arange(size) + 0.5) / size
+    v, u = np.meshgrid(c, c, indexing="ij")
+    d = np.stack([(2 * u - 1) * t, (2 * v - 1) * t, np.ones_like(u)], axis=-1).reshape(-1, 3)
+    d_lum = d * np.array([1.0, -1.0, -1.0])
+    cd = vendor.intensity(d_lum)[:, 1].reshape(size, size)
+    return np.repeat((cd / cd.max())[:, :, None], 3, axis=2)
+
+
+def test_vendor_ies_light_tilted_renders_the_photograph(tmp_path: Path):
+    """A real vendor's asymmetric distribution (RAB flood_2.1.IES inside a 60 degree cone),
+    tilted 30 degrees and turned about its axis, rendered by Mitsuba; the export is given the
+    vendor's table as the spot emits it."""
+    import dataclasses
+
+    from examples.presets import preset
+    from tests.export_scenes import mitsuba_spot_scene
+    from tests.scenes import render_scene
+
+    desc = preset("asym-room")
+    light = dataclasses.replace(
+        desc.light, texture=vendor_texture(desc.light.cutoff_deg), beam_deg=59.0,
+        up=(0.6, 0.8, 0.0), rgb=(20.0, 19.0, 17.0),
+    )  # fmt: skip
+    root = render_scene(desc.replace(light=light), tmp_path / "vendor", spp=64, brackets=False)
+    truth = json.loads((root / "truth.json").read_text())
+    photo = root / "bundle" / "photos" / "view0.exr"
+    rel = _render_and_compare(mitsuba_spot_scene(root), truth, photo, tmp_path)
+    assert np.abs(np.median(rel)) < 0.01
+    assert np.abs(rel).max() < BLOCK_RTOL
