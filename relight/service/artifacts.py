@@ -26,6 +26,8 @@ MEDIA_TYPES = {
     ".tiff": "image/tiff",
     ".ies": "application/x-ies-lm-63",
     ".ldt": "application/x-eulumdat",
+    ".usda": "model/vnd.usda",
+    ".py": "text/x-python",
     ".json": "application/json",
     ".ply": "model/x-ply",
     ".obj": "model/obj",
