@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from relight.core.cameras import load_cameras
-from relight.core.export.scene import ExportScene, load_export_scene
+from relight.core.export.scene import ExportScene, InsertedObject, load_export_scene
 from relight.core.goniometric import Goniometric
 from relight.core.goniometric_fit import beam_aligned_luminaire_from_world
 from relight.core.light import Light
@@ -29,8 +29,24 @@ def truth_spot(truth: dict, step_deg: float = 1.0, asymmetry: float = 0.0) -> Go
     return Goniometric.from_table(g, p, f[:, :, None] * np.asarray(truth["light_rgb_on_axis"]))
 
 
-def truth_scene(example_room: Path, asymmetry: float = 0.0, tilt_x_hint=None) -> ExportScene:
-    """The example room as truth.json says it is (geometry, reflectances, light, camera)."""
+def truth_objects(example_room: Path) -> list[InsertedObject]:
+    """The bundle's render request's objects (mesh, transform, albedo) in world metres."""
+    bundle = example_room / "bundle"
+    manifest = json.loads((bundle / "scene.json").read_text())
+    out = []
+    for obj in manifest["render"]["objects"]:
+        mesh = load_polygon_mesh(bundle / obj["mesh"])
+        m = np.asarray(obj["transform"], float)
+        v = mesh.vertices @ m[:3, :3].T + m[:3, 3]
+        out.append(InsertedObject(obj["name"], v, mesh.faces, tuple(obj["albedo"])))
+    return out
+
+
+def truth_scene(
+    example_room: Path, asymmetry: float = 0.0, tilt_x_hint=None, with_objects: bool = False
+) -> ExportScene:
+    """The example room as truth.json says it is (geometry, reflectances, light, camera), and
+    the render's inserted objects if asked."""
     truth = json.loads((example_room / "truth.json").read_text())
     bundle = example_room / "bundle"
     mesh = load_polygon_mesh(bundle / "geometry" / "scene.obj")
@@ -38,7 +54,8 @@ def truth_scene(example_room: Path, asymmetry: float = 0.0, tilt_x_hint=None) ->
     rho = np.asarray([refl[n] for n in mesh.polygon_names], float)
     frame = beam_aligned_luminaire_from_world(np.asarray([truth["light_axis"]]), x_hint=tilt_x_hint)
     light = Light.make(truth["light_position"], None, truth_spot(truth, asymmetry=asymmetry), frame)
-    return load_export_scene(mesh, rho, light, load_cameras(bundle / "cameras"))
+    objects = truth_objects(example_room) if with_objects else []
+    return load_export_scene(mesh, rho, light, load_cameras(bundle / "cameras"), objects)
 
 
 def mitsuba_spot_scene(root: Path, step_deg: float = 0.5) -> ExportScene:

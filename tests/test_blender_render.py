@@ -37,23 +37,31 @@ def _bpy_python() -> str:
 
 
 def _directly_lit(scene, truth: dict, width: int, height: int, scale: int) -> np.ndarray:
-    """bool (H, W) at the render's resolution: the pixel's surface point is inside the spot's
-    full beam and sees the light (the ceiling and upper walls get indirect light only)."""
+    """bool (H, W) at the render's resolution: the pixel sees a room surface (not an inserted
+    object) inside the spot's full beam that sees the light, objects casting shadows (the
+    ceiling and upper walls get indirect light only)."""
     from relight.transport.raycast import RayCaster
 
     cam = next(iter(scene.cameras.values()))
-    caster = RayCaster(scene.mesh.vertices, scene.mesh.faces)
+    vertices, faces = [scene.mesh.vertices], [scene.mesh.faces]
+    offset = len(scene.mesh.vertices)
+    for obj in scene.objects:
+        vertices.append(np.asarray(obj.vertices, float))
+        faces.append(np.asarray(obj.faces, np.int64) + offset)
+        offset += len(obj.vertices)
+    caster = RayCaster(np.vstack(vertices), np.vstack(faces))
     w, h = width // scale, height // scale
     u, v = np.meshgrid((np.arange(w) + 0.5) * scale, (np.arange(h) + 0.5) * scale)
     o, d = cam.pixel_rays(np.stack([u.ravel(), v.ravel()], axis=1))
     hits = caster.intersect(o, d)
+    on_room = np.isfinite(hits.t) & (hits.prim_id < len(scene.mesh.faces))
     p = o + d * np.where(np.isfinite(hits.t), hits.t, 0.0)[:, None]
     to_light = np.asarray(truth["light_position"]) - p
     dist = np.linalg.norm(to_light, axis=1)
     axis = np.asarray(truth["light_axis"])
     in_beam = (-to_light / dist[:, None]) @ axis > np.cos(np.radians(truth["beam_deg"]))
     seen = ~caster.occluded(p + 1e-4 * to_light / dist[:, None], to_light, tfar=dist - 2e-3)
-    return (np.isfinite(hits.t) & in_beam & seen).reshape(h, w)
+    return (on_room & in_beam & seen).reshape(h, w)
 
 
 def _blocks(img: np.ndarray) -> np.ndarray:
@@ -61,7 +69,9 @@ def _blocks(img: np.ndarray) -> np.ndarray:
     return img[:h, :w].reshape(h // BLOCK_PX, BLOCK_PX, w // BLOCK_PX, BLOCK_PX, -1).mean((1, 3))
 
 
-def _render_and_compare(scene, truth: dict, photo_path: Path, tmp_path: Path) -> np.ndarray:
+def _render_and_compare(
+    scene, truth: dict, photo_path: Path, tmp_path: Path, objects: bool = False
+) -> np.ndarray:
     """Export ``scene``, render its first view with Cycles at half resolution and return the
     relative error of every wholly, directly lit 8x8 block of the photograph's luminance."""
     python = _bpy_python()
@@ -70,7 +80,7 @@ def _render_and_compare(scene, truth: dict, photo_path: Path, tmp_path: Path) ->
     out = tmp_path / "render.exr"
     args = ["--render", view, str(out), "--samples", str(SAMPLES), "--scale", "50"]
     proc = subprocess.run(
-        [python, str(tmp_path / "blender_scene.py"), *args, "--no-objects"],
+        [python, str(tmp_path / "blender_scene.py"), *args, *([] if objects else ["--no-objects"])],
         capture_output=True, text=True, timeout=600, cwd=tmp_path,
     )  # fmt: skip
     assert proc.returncode == 0 and out.is_file(), proc.stderr[-2000:]
@@ -93,6 +103,17 @@ def test_exported_room_renders_the_photograph(example_room: Path, tmp_path: Path
     photo = example_room / "bundle" / "photos" / "view0.exr"
     rel = _render_and_compare(truth_scene(example_room), truth, photo, tmp_path)
     assert np.abs(np.median(rel)) < 0.005  # no scale left to fit
+    assert np.abs(rel).max() < BLOCK_RTOL
+
+
+def test_inserted_object_renders_the_truth_with_the_object(example_room: Path, tmp_path: Path):
+    """The render's sphere exported with the room: Cycles against Mitsuba's render of the room
+    with the sphere (its shadow and the light it reflects included)."""
+    truth = json.loads((example_room / "truth.json").read_text())
+    photo = example_room / "truth_with_object.exr"
+    scene = truth_scene(example_room, with_objects=True)
+    rel = _render_and_compare(scene, truth, photo, tmp_path, objects=True)
+    assert np.abs(np.median(rel)) < 0.005
     assert np.abs(rel).max() < BLOCK_RTOL
 
 
