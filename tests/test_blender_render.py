@@ -171,3 +171,49 @@ def test_vendor_ies_light_tilted_renders_the_photograph(tmp_path: Path):
     rel = _render_and_compare(mitsuba_spot_scene(root), truth, photo, tmp_path)
     assert np.abs(np.median(rel)) < 0.01
     assert np.abs(rel).max() < BLOCK_RTOL
+
+
+PROJECT_SNIPPET = """
+import importlib.util, json, sys
+import bpy  # noqa: F401  (makes mathutils and bpy_extras importable)
+from mathutils import Vector
+from bpy_extras.object_utils import world_to_camera_view
+spec = importlib.util.spec_from_file_location("room", sys.argv[1])
+room = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(room)
+scene = room.build(1)
+cam = room.SCENE["cameras"][0]
+scene.render.resolution_x, scene.render.resolution_y = cam["width"], cam["height"]
+points = json.loads(sys.argv[2])
+ndc = [list(world_to_camera_view(scene, scene.objects[cam["name"]], Vector(p))) for p in points]
+print("NDC", json.dumps(ndc))
+"""
+
+
+def test_blender_camera_projects_as_colmap(example_room: Path, tmp_path: Path):
+    """Blender's camera (lens, sensor, shift from an off-centre principal point, pose) maps
+    world points to the pixels COLMAP's model gives (``world_to_camera_view``)."""
+    import dataclasses
+
+    python = _bpy_python()
+    scene = truth_scene(example_room)
+    view = scene.cameras["view0"]
+    shifted = dataclasses.replace(view, params=np.array([251.0, 251.0, 141.0, 131.5]))
+    scene = dataclasses.replace(scene, cameras={"view0": shifted})
+    write_blender_script(scene, tmp_path / "blender_scene.py", 1)
+    px, depth = shifted.project(scene.mesh.vertices)
+    front = depth > 0.1
+    points = scene.mesh.vertices[front].tolist()
+    (tmp_path / "project.py").write_text(PROJECT_SNIPPET)
+    proc = subprocess.run(
+        [python, str(tmp_path / "project.py"), str(tmp_path / "blender_scene.py"),
+         json.dumps(points)],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    line = next(s for s in proc.stdout.splitlines() if s.startswith("NDC "))
+    ndc = np.asarray(json.loads(line[4:]))
+    u = ndc[:, 0] * shifted.width
+    v = (1.0 - ndc[:, 1]) * shifted.height
+    np.testing.assert_allclose(np.stack([u, v], axis=1), px[front], atol=1e-3)
+    np.testing.assert_allclose(ndc[:, 2], depth[front], rtol=1e-6)

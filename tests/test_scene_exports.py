@@ -168,3 +168,33 @@ def test_export_stage_writes_every_format(example_room: Path, tmp_path: Path):
     compile(script, "blender_scene.py", "exec")  # valid Python, data filled in
     assert "SCENE: dict = json.loads(" in script and "_RELIGHT_CONVENTION" in script
     assert ctx.figures["polygons"] == 11 and ctx.figures["cameras"] == 1
+
+
+def test_usd_camera_with_off_centre_principal_point(example_room: Path, tmp_path: Path):
+    """A view whose principal point is off the image centre projects through the USD camera
+    (``Gf.Frustum`` of ``UsdGeom.Camera``) where COLMAP's model puts it."""
+    import dataclasses
+
+    from pxr import Gf, Usd, UsdGeom
+
+    scene = truth_scene(example_room)
+    view = scene.cameras["view0"]
+    shifted = dataclasses.replace(view, params=np.array([251.0, 251.0, 141.0, 131.5]))
+    scene = dataclasses.replace(scene, cameras={"view0": shifted})
+    write_usd(scene, tmp_path / "room.usda")
+    stage = Usd.Stage.Open(str(tmp_path / "room.usda"))
+    gf_cam = UsdGeom.Camera(stage.GetPrimAtPath("/Room/Cameras/view0")).GetCamera(0)
+    frustum = gf_cam.frustum
+    corner = scene.mesh.vertices
+    expected, depth = shifted.project(corner)
+    tested = 0
+    for point, px, z in zip(corner, expected, depth, strict=True):
+        if z <= 0.1:
+            continue
+        ndc = frustum.ComputeProjectionMatrix().Transform(
+            frustum.ComputeViewMatrix().Transform(Gf.Vec3d(*point))
+        )
+        u, v = (ndc[0] + 1) / 2 * shifted.width, (1 - ndc[1]) / 2 * shifted.height
+        assert abs(u - px[0]) < 1e-3 and abs(v - px[1]) < 1e-3, (u, v, px)
+        tested += 1
+    assert tested >= 10

@@ -34,7 +34,7 @@ class ExportSceneParams(StageParams):
 
 @stage(
     name="export_scene",
-    version="3",  # USD, IES for Cycles, Blender script
+    version="4",  # USD, IES for Cycles, Blender script (aperture offsets fixed)
     inputs={
         "geometry": "geometry",
         "light": "light",

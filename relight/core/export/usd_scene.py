@@ -125,8 +125,10 @@ def camera_apertures_mm(cam: ViewCamera) -> dict[str, float]:
         "focalLength": focal,
         "horizontalAperture": FILM_WIDTH_MM,
         "verticalAperture": cam.height * mm_per_px * fx / fy,
-        "horizontalApertureOffset": (cx - cam.width / 2.0) * mm_per_px,
-        "verticalApertureOffset": -(cy - cam.height / 2.0) * mm_per_px * fx / fy,
+        # a positive offset moves the film window right / up of the optical axis, whose
+        # image is then left of / below the image centre (cx < W/2, cy > H/2)
+        "horizontalApertureOffset": (cam.width / 2.0 - cx) * mm_per_px,
+        "verticalApertureOffset": (cy - cam.height / 2.0) * mm_per_px * fx / fy,
     }
 
 
