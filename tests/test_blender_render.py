@@ -183,7 +183,7 @@ room = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(room)
 scene = room.build(1)
 cam = room.SCENE["cameras"][0]
-scene.render.resolution_x, scene.render.resolution_y = cam["width"], cam["height"]
+room.use_camera(scene, cam)
 points = json.loads(sys.argv[2])
 ndc = [list(world_to_camera_view(scene, scene.objects[cam["name"]], Vector(p))) for p in points]
 print("NDC", json.dumps(ndc))
@@ -191,14 +191,16 @@ print("NDC", json.dumps(ndc))
 
 
 def test_blender_camera_projects_as_colmap(example_room: Path, tmp_path: Path):
-    """Blender's camera (lens, sensor, shift from an off-centre principal point, pose) maps
+    """Blender's camera (lens, sensor, shift from an off-centre principal point, pixel aspect
+    for fx != fy, pose) maps
     world points to the pixels COLMAP's model gives (``world_to_camera_view``)."""
     import dataclasses
 
     python = _bpy_python()
     scene = truth_scene(example_room)
     view = scene.cameras["view0"]
-    shifted = dataclasses.replace(view, params=np.array([251.0, 251.0, 141.0, 131.5]))
+    # off-centre principal point, non-square pixels
+    shifted = dataclasses.replace(view, params=np.array([251.0, 262.0, 141.0, 131.5]))
     scene = dataclasses.replace(scene, cameras={"view0": shifted})
     write_blender_script(scene, tmp_path / "blender_scene.py", 1)
     px, depth = shifted.project(scene.mesh.vertices)

@@ -171,7 +171,8 @@ def test_export_stage_writes_every_format(example_room: Path, tmp_path: Path):
 
 
 def test_usd_camera_with_off_centre_principal_point(example_room: Path, tmp_path: Path):
-    """A view whose principal point is off the image centre projects through the USD camera
+    """A view whose principal point is off the image centre (and fx != fy) projects through
+    the USD camera
     (``Gf.Frustum`` of ``UsdGeom.Camera``) where COLMAP's model puts it."""
     import dataclasses
 
@@ -179,7 +180,7 @@ def test_usd_camera_with_off_centre_principal_point(example_room: Path, tmp_path
 
     scene = truth_scene(example_room)
     view = scene.cameras["view0"]
-    shifted = dataclasses.replace(view, params=np.array([251.0, 251.0, 141.0, 131.5]))
+    shifted = dataclasses.replace(view, params=np.array([251.0, 262.0, 141.0, 131.5]))
     scene = dataclasses.replace(scene, cameras={"view0": shifted})
     write_usd(scene, tmp_path / "room.usda")
     stage = Usd.Stage.Open(str(tmp_path / "room.usda"))

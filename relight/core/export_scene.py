@@ -34,7 +34,7 @@ class ExportSceneParams(StageParams):
 
 @stage(
     name="export_scene",
-    version="4",  # USD, IES for Cycles, Blender script (aperture offsets fixed)
+    version="5",  # USD, IES for Cycles, Blender script (offsets, pixel aspect)
     inputs={
         "geometry": "geometry",
         "light": "light",

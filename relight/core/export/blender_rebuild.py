@@ -124,13 +124,19 @@ def build(samples: int = 64, with_objects: bool = True):
     return scene
 
 
+def use_camera(scene, cam: dict) -> None:
+    """Make ``cam`` the scene's camera: its image size and pixel aspect."""
+    scene.camera = bpy.data.objects[cam["name"]]
+    scene.render.resolution_x, scene.render.resolution_y = cam["width"], cam["height"]
+    scene.render.pixel_aspect_x, scene.render.pixel_aspect_y = cam.get("pixel_aspect", (1, 1))
+
+
 def render(scene, view: str, out_path: str, scale_percent: int) -> None:
     """Render ``view`` to a linear EXR at ``out_path``."""
     cam = next((c for c in SCENE["cameras"] if c["name"] == view), None)
     if cam is None:
         raise SystemExit(f"no view {view!r}; views are {[c['name'] for c in SCENE['cameras']]}")
-    scene.camera = bpy.data.objects[view]
-    scene.render.resolution_x, scene.render.resolution_y = cam["width"], cam["height"]
+    use_camera(scene, cam)
     scene.render.resolution_percentage = scale_percent
     scene.render.filepath = out_path
     bpy.ops.render.render(write_still=True)

@@ -53,7 +53,15 @@ def blender_camera(cam: ViewCamera) -> dict:
         "shift_x": mm["horizontalApertureOffset"] / mm_per_px / side,
         "shift_y": mm["verticalApertureOffset"] / mm_per_px / side,
         "matrix_world": _world_matrix(usd_camera_rows(cam), cam.center_in_world),
+        "pixel_aspect": _pixel_aspect(mm["horizontalAperture"], mm["verticalAperture"], cam),
     }
+
+
+def _pixel_aspect(h_mm: float, v_mm: float, cam: ViewCamera) -> list[float]:
+    """Blender's pixel aspect (x, y), each >= 1: a pixel's width over its height is fy / fx
+    (= the film's aspect over the image's)."""
+    ratio = (h_mm / cam.width) / (v_mm / cam.height)
+    return [ratio, 1.0] if ratio >= 1.0 else [1.0, 1.0 / ratio]
 
 
 def light_power_w(scene: ExportScene) -> float:
