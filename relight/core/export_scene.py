@@ -21,9 +21,16 @@ copied into a run's ``export/`` folder:
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from pydantic import Field
 
 from relight.pipeline.stage import StageContext, StageFailure, StageParams, stage
+
+if TYPE_CHECKING:
+    from relight.core.cameras import ViewCamera
+    from relight.core.export.scene import InsertedObject
+    from relight.core.mesh_io import PolygonMesh
 
 
 class ExportSceneParams(StageParams):
@@ -87,7 +94,9 @@ def export_scene(ctx: StageContext) -> None:
     )
 
 
-def _objects(ctx: StageContext, mesh, cameras) -> list:
+def _objects(
+    ctx: StageContext, mesh: PolygonMesh, cameras: dict[str, ViewCamera]
+) -> list[InsertedObject]:
     """The render request's objects in world metres (placed as ``insert_objects`` places
     them: a ``transform``, or ``place`` on a surface point of the request's view)."""
     import numpy as np
