@@ -219,3 +219,32 @@ def test_blender_camera_projects_as_colmap(example_room: Path, tmp_path: Path):
     v = (1.0 - ndc[:, 1]) * shifted.height
     np.testing.assert_allclose(np.stack([u, v], axis=1), px[front], atol=1e-3)
     np.testing.assert_allclose(ndc[:, 2], depth[front], rtol=1e-6)
+
+
+def test_cli_saves_a_blend_file(example_room: Path, tmp_path: Path):
+    """``relight export blender RUN_DIR --blend``: the script run by bpy saves room.blend."""
+    from relight.pipeline.store import ArtifactStore
+    from relight.pipeline.workflow import RUN_META
+    from relight.service.cli import main
+
+    python = _bpy_python()
+    write_blender_script(truth_scene(example_room), tmp_path / "blender_scene.py", 1)
+    store = ArtifactStore(tmp_path / "store")
+    formats = {"blender": ["blender_scene.py", "light_cycles.ies"]}
+    digest = store.put_files(
+        {
+            "formats.json": json.dumps(formats).encode(),
+            "blender_scene.py": tmp_path / "blender_scene.py",
+            "light_cycles.ies": tmp_path / "light_cycles.ies",
+        }
+    )
+    run = tmp_path / "run"
+    (run / RUN_META).parent.mkdir(parents=True)
+    meta = {"store": str(store.root), "sources": {}, "manifest": {}}
+    (run / RUN_META).write_text(json.dumps({**meta, "artifacts": {"scene_export": digest}}))
+    argv = ["export", "blender", str(run), "--executor", "inline", "--blend"]
+    assert main([*argv, "--bpy-python", python]) == 0
+    blend = run / "export" / "room.blend"
+    magic = blend.read_bytes()[:7]
+    assert magic == b"BLENDER" or magic[:4] == b"\x28\xb5\x2f\xfd"  # plain or zstd (Blender 5)
+    assert blend.stat().st_size > 10_000

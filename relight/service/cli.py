@@ -146,6 +146,30 @@ def cmd_export(args: argparse.Namespace) -> int:
     finally:
         executor.shutdown()
     print(f"{args.format} export in {out.resolve()}: {', '.join(p.name for p in written)}")
+    if args.blend:
+        return _save_blend(args, out)
+    return 0
+
+
+def _save_blend(args: argparse.Namespace, out: Path) -> int:
+    """Run the exported Blender script with a Python that has ``bpy`` to save ``room.blend``."""
+    import os
+    import subprocess
+
+    python = args.bpy_python or os.environ.get("RELIGHT_BPY_PYTHON")
+    if args.format != "blender" or not python:
+        print("--blend needs the blender format and --bpy-python (or RELIGHT_BPY_PYTHON)",
+              file=sys.stderr)  # fmt: skip
+        return EXIT_BAD_INPUT
+    blend = out / "room.blend"
+    proc = subprocess.run(
+        [python, str(out / "blender_scene.py"), "--save", str(blend)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if proc.returncode != 0 or not blend.is_file():
+        print(f"bpy could not save room.blend: {proc.stderr.strip()[-500:]}", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"saved {blend.resolve()}")
     return 0
 
 
@@ -207,6 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("format", choices=("usd", "blender"))
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, default=None, help="folder (default RUN_DIR/export)")
+    p.add_argument("--blend", action="store_true", help="also save room.blend (needs bpy)")
+    p.add_argument("--bpy-python", default=None, help="a Python with bpy (or RELIGHT_BPY_PYTHON)")
     execution(p)
     p.set_defaults(func=cmd_export)
     p = sub.add_parser("schema", help="print the JSON Schema of scene.json")
