@@ -1,8 +1,9 @@
 """Stage ``export_scene``: the recovered room in the tools people use (issue 15).
 
-Reads the geometry, the recovered light and reflectances and the cameras (and, when the
-bundle asks for a render, its inserted objects) and writes the ``scene_export`` artifact,
-copied into a run's ``export/`` folder:
+Reads the geometry, the recovered light and reflectances and the cameras and writes the
+``scene_export`` artifact, copied into a run's ``export/`` folder. The room only: a render's
+inserted objects would make every re-render (``relight render``, ``POST /renders``) run this
+stage again; the writers take objects (:class:`relight.core.export.scene.InsertedObject`).
 
 ========================  =======================================================================
 ``scene.usda``            USD stage: polygons, ``UsdPreviewSurface`` reflectances, a
@@ -21,16 +22,9 @@ copied into a run's ``export/`` folder:
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 from pydantic import Field
 
 from relight.pipeline.stage import StageContext, StageFailure, StageParams, stage
-
-if TYPE_CHECKING:
-    from relight.core.cameras import ViewCamera
-    from relight.core.export.scene import InsertedObject
-    from relight.core.mesh_io import PolygonMesh
 
 
 class ExportSceneParams(StageParams):
@@ -41,14 +35,13 @@ class ExportSceneParams(StageParams):
 
 @stage(
     name="export_scene",
-    version="5",  # USD, IES for Cycles, Blender script (offsets, pixel aspect)
+    version="6",  # the room only (no render.request input)
     inputs={
         "geometry": "geometry",
         "light": "light",
         "materials": "materials",
         "cameras": "cameras",
     },
-    optional_inputs={"request": "render.request"},
     outputs=("scene_export",),
     params=ExportSceneParams,
     libraries=("numpy", "usd-core"),
@@ -70,9 +63,8 @@ def export_scene(ctx: StageContext) -> None:
     rho = load_materials(ctx.input("materials"), list(mesh.polygon_names))
     light = load_light(ctx.input("light"))
     cameras = load_camera_model(ctx.input("cameras"))
-    objects = _objects(ctx, mesh, cameras) if ctx.has_input("request") else []
     try:
-        scene = load_export_scene(mesh, rho, light, cameras, objects)
+        scene = load_export_scene(mesh, rho, light, cameras)
     except ValueError as exc:
         raise StageFailure(f"export_scene: {exc}") from None
     out = ctx.output("scene_export")
@@ -89,31 +81,5 @@ def export_scene(ctx: StageContext) -> None:
     ctx.figures.update(
         polygons=len(mesh.polygon_names),
         cameras=len(cameras),
-        objects=len(objects),
         photo_units_per_candela=scene.photo_units_per_candela,
     )
-
-
-def _objects(
-    ctx: StageContext, mesh: PolygonMesh, cameras: dict[str, ViewCamera]
-) -> list[InsertedObject]:
-    """The render request's objects in world metres (placed as ``insert_objects`` places
-    them: a ``transform``, or ``place`` on a surface point of the request's view)."""
-    import numpy as np
-
-    from relight.core.artifacts.json_files import read_json
-    from relight.core.export.scene import InsertedObject
-    from relight.insertion.insert_objects import request_objects
-    from relight.transport.raycast import RayCaster
-
-    request = read_json(ctx.input("request") / "request.json", "render.request")
-    camera = cameras.get(request["view"])
-    if camera is None:
-        raise StageFailure(f"render.view: no view {request['view']!r} in the cameras")
-    caster = RayCaster(mesh.vertices, mesh.faces)
-    out = []
-    for obj in request_objects(ctx, request, camera, caster):
-        m = np.asarray(obj.world_from_object, float)
-        v = np.asarray(obj.vertices, float) @ m[:3, :3].T + m[:3, 3]
-        out.append(InsertedObject(obj.name, v, np.asarray(obj.faces), tuple(obj.albedo)))
-    return out

@@ -147,7 +147,7 @@ def _surface_point(
     return hits.points(o, d)[0], n
 
 
-def request_objects(
+def _objects(
     ctx: StageContext, request: dict, camera: ViewCamera, caster: RayCaster
 ) -> list[InsertedObject]:
     """The request's objects, placed (a ``transform``, or ``place`` on a surface point)."""
@@ -254,7 +254,7 @@ def insert_objects(ctx: StageContext) -> None:
         np.asarray(F),
         load_direct_irradiance(ctx.input("radiosity")),
     )
-    objects = request_objects(ctx, request, camera, scene.caster)
+    objects = _objects(ctx, request, camera, scene.caster)
     settings = _settings(ctx.params, request)
     rng = np.random.default_rng(ctx.params.seed)
     light = scene.light.with_sampler(max(settings.shadow_rays, MIN_GRID_RAYS), rng)
