@@ -109,6 +109,7 @@ def test_exported_room_renders_the_photograph(example_room: Path, tmp_path: Path
 def test_inserted_object_renders_the_truth_with_the_object(example_room: Path, tmp_path: Path):
     """The render's sphere exported with the room: Cycles against Mitsuba's render of the room
     with the sphere (its shadow and the light it reflects included)."""
+    _bpy_python()
     truth = json.loads((example_room / "truth.json").read_text())
     photo = example_room / "truth_with_object.exr"
     scene = truth_scene(example_room, with_objects=True)
@@ -124,6 +125,7 @@ def test_asymmetric_tilted_light_renders_the_photograph(tmp_path: Path):
     from tests.export_scenes import mitsuba_spot_scene
     from tests.scenes import render_scene
 
+    _bpy_python()  # skip before rendering the photograph
     root = render_scene("asym-room", tmp_path / "asym", spp=64, brackets=False)
     truth = json.loads((root / "truth.json").read_text())
     photo = root / "bundle" / "photos" / "view0.exr"
@@ -160,6 +162,7 @@ def test_vendor_ies_light_tilted_renders_the_photograph(tmp_path: Path):
     from tests.export_scenes import mitsuba_spot_scene
     from tests.scenes import render_scene
 
+    _bpy_python()  # skip before rendering the photograph
     desc = preset("asym-room")
     light = dataclasses.replace(
         desc.light, texture=vendor_texture(desc.light.cutoff_deg), beam_deg=59.0,
