@@ -90,7 +90,7 @@ class InverseRadiosityParams(StageParams):
 
 @stage(
     name="inverse_radiosity",
-    version="4",  # the extrapolation prior: symmetry detection, labels, per-direction errors
+    version="5",  # 4: extrapolation prior, labels, errors; 5: relative light.ies, light.ldt
     inputs={
         "patches": "patches",
         "patch_radiosity": "patch_radiosity",
@@ -106,6 +106,7 @@ class InverseRadiosityParams(StageParams):
     exports={
         "light/light.json": "light.json",
         "light/light.ies": "light.ies",
+        "light/light.ldt": "light.ldt",
         "materials/materials.json": "materials.json",
     },
 )

@@ -14,7 +14,9 @@ sections 2.2-2.4) and the forward stages read.
                                   labels and relative errors)
 ``light/light.ies``               the goniometric, LM-63-2019 type C, luminance Y in the
                                   luminaire frame; ``[_RELIGHT_COVERAGE]`` labels every
-                                  direction, ``[_RELIGHT_PRIOR]`` the extrapolation prior
+                                  direction, ``[_RELIGHT_PRIOR]`` the extrapolation prior;
+                                  relative photometry (per 1000 lm)
+``light/light.ldt``               the same table as EULUMDAT (cd/klm, Isym 0 or 1)
 ``light/goniometric.npz``         the RGB table (``gamma_deg``, ``phi_deg``, ``rgb``,
                                   ``nearest_sample_deg``, ``coverage_deg``, ``label``,
                                   ``rgb_stderr``), ``frame``
@@ -39,7 +41,9 @@ from relight.core.artifacts.json_files import read_json
 from relight.core.goniometric import Goniometric
 from relight.core.goniometric_extrapolation import Extrapolation, label_rows, label_solid_angles
 from relight.core.light import Light
+from relight.core.photometry import light_table
 from relight.core.photometry_ies import write_ies
+from relight.core.photometry_ldt import write_ldt
 from relight.pipeline.stage import StageFailure
 
 if TYPE_CHECKING:
@@ -152,8 +156,7 @@ def write_light(
     if ex is not None:
         doc["extrapolation"] = ex.to_json(g)
     (out / "light.json").write_text(json.dumps(doc, indent=1))
-    keywords = {"LUMINAIRE": "reconstructed by inverse radiosity", **coverage_keywords(g, ex)}
-    write_ies(g, out / "light.ies", keywords=keywords)
+    write_photometric_files(out, g, keywords=coverage_keywords(g, ex))
     extra = {} if g.label is None else {"label": g.label}
     if g.rgb_stderr is not None:
         extra["rgb_stderr"] = g.rgb_stderr
@@ -192,6 +195,23 @@ def coverage_keywords(g: Goniometric, ex: Extrapolation | None) -> dict[str, str
             )
         out["_RELIGHT_PRIOR"] = prior
     return out
+
+
+def write_photometric_files(
+    out: Path,
+    gonio: Goniometric,
+    candela_per_unit: float | None = None,
+    keywords: dict[str, str] | None = None,
+) -> None:
+    """``light.ies`` (LM-63-2019) and ``light.ldt`` (EULUMDAT) of a recovered goniometric, for
+    lighting software: luminance Y in the luminaire frame, relative photometry (per 1000 lm,
+    said so in both files) unless ``candela_per_unit`` calibrates the photographs -- the
+    bundle format has no such key, so the stage writes relative files
+    (:func:`relight.core.photometry.light_table`). ``keywords`` go into the IES file."""
+    table = light_table(gonio, candela_per_unit)
+    name = {"LUMINAIRE": "reconstructed by inverse radiosity", **(keywords or {})}
+    write_ies(table, Path(out) / "light.ies", keywords=name)
+    write_ldt(table, Path(out) / "light.ldt", luminaire_name=name["LUMINAIRE"])
 
 
 def write_materials(out: Path, rec: Reconstruction, polygon_names: list[str]) -> None:
