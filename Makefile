@@ -70,7 +70,7 @@ format: setup
 typecheck: setup
 	$(VENV)/bin/mypy --config-file mypy.ini relight/pipeline relight/service
 
-test: setup tools lint typecheck
+test: setup tools bpy-setup lint typecheck
 	$(VENV)/bin/pytest -q -ra
 
 # A separate venv for openapi-python-client (its httpx < 0.29 conflicts with the project's
