@@ -161,11 +161,15 @@ def run_bundle(
     overrides: Mapping[str, Mapping[str, Any]] | None = None,
     on_event: Callable[[StageOutcome], None] | None = None,
     plugins: tuple[str, ...] = DEFAULT_PLUGINS,
+    deep: bool = True,
 ) -> tuple[RunResult, dict[str, Any]]:
-    """Validate, run and export one bundle (raises BundleError / ParamError on bad input)."""
+    """Validate, run and export one bundle (raises BundleError / ParamError on bad input).
+
+    ``deep=False`` skips the stages' file checks (the service ran them at intake, in its
+    checker process, and its own process must not load the native readers)."""
     store = ArtifactStore(store_root or default_store_root())
     store.clean_tmp()
-    with open_bundle(bundle_path, plugins=plugins) as bundle:
+    with open_bundle(bundle_path, plugins=plugins, deep=deep) as bundle:
         prepared = prepare(store, bundle, overrides, plugins=plugins, on_event=on_event)
     result = prepared.runner.run(prepared.sources, prepared.facts, executor)
     report = write_run(out_dir, store, prepared, result, Path(bundle_path).name, plugins)

@@ -27,6 +27,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError
 
+from relight.pipeline.checked_bundle import shutdown_checker
 from relight.pipeline.manifest import Render as Placement
 from relight.service import errors
 from relight.service.auth import KeyVerifier, store_key
@@ -77,6 +78,7 @@ def stop_service(state: ServiceState) -> None:
         state.runner.stop()
     if state.deliverer is not None:
         state.deliverer.stop()
+    shutdown_checker()
     state.db.dispose()
 
 

@@ -10,7 +10,8 @@ Order (cheapest first, nothing decoded before its size is known):
 3. the manifest and the files it names (``open_bundle(deep=False)``);
 4. image sizes from headers (:mod:`relight.service.imagehdr`), mesh sizes, and mesh references
    that leave the bundle (OBJ ``mtllib``, MTL maps, glTF ``uri``);
-5. the stages' own file checks (``open_bundle(deep=True)``), which may decode images.
+5. the stages' own file checks (``open_bundle(deep=True)``), which may decode images, in a
+   checker process (``pipeline/checked_bundle.py``: no native library in the API process).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path, PurePosixPath
 from urllib.parse import unquote
 
 from relight.pipeline.bundle import BundleError, BundleLimits, Problem, open_bundle
+from relight.pipeline.checked_bundle import open_checked_bundle
 from relight.pipeline.manifest import Manifest
 from relight.service.imagehdr import ImageHeaderError, image_sizes
 from relight.service.settings import Limits
@@ -275,7 +277,7 @@ def accept_archive(archive: Path, dest: Path, limits: Limits, plugins: tuple[str
             problems = file_problems(bundle.root, limits)
             if problems:
                 raise BundleError(problems)
-            checked = open_bundle(bundle.root, limits=blimits, deep=True, plugins=plugins)
+            checked = open_checked_bundle(bundle.root, limits=blimits, plugins=plugins)
             sizes = [p.stat().st_size for p in bundle.root.rglob("*") if p.is_file()]
             dest.parent.mkdir(parents=True, exist_ok=True)
             shutil.move(str(bundle.root), str(dest))

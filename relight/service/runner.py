@@ -307,6 +307,7 @@ class Runner:
                 overrides,
                 on_event=self._event_fn(job_id, Job),
                 plugins=self.settings.plugins,
+                deep=False,  # checked at intake; no native reader in this process
             )
             state = "succeeded" if result.ok else "failed"
             error = ops.failure_error(report["stages"])

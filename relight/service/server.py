@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,24 @@ def create_key_for(settings: Settings, tenant: str) -> str:
         db.dispose()
 
 
+def _graceful_server_class() -> type[Any]:
+    """uvicorn's Server, except that a SIGTERM is a requested stop: uvicorn drains the
+    in-flight requests (up to ``timeout_graceful_shutdown``), the lifespan stops the runner
+    and its workers, and the process exits 0 (uvicorn would re-raise the signal, exit 143)."""
+    import uvicorn
+
+    class GracefulServer(uvicorn.Server):
+        def handle_exit(self, sig: int, frame: Any) -> None:
+            if sig == signal.SIGTERM and not self.should_exit:
+                log.info("SIGTERM: draining requests, stopping workers")
+            super().handle_exit(sig, frame)
+            captured = getattr(self, "_captured_signals", None)
+            if isinstance(captured, list):
+                captured[:] = [s for s in captured if s != signal.SIGTERM]
+
+    return GracefulServer
+
+
 def serve(args: argparse.Namespace) -> int:
     """Entry point of ``relight serve`` (args: host, port, data, database, executor,
     and optionally create_key)."""
@@ -58,6 +77,7 @@ def serve(args: argparse.Namespace) -> int:
 
     logging.getLogger("service").setLevel(logging.INFO)
     app = create_app(settings)
+    server_class = _graceful_server_class()
     config = uvicorn.Config(
         app,
         host=args.host,
@@ -67,7 +87,7 @@ def serve(args: argparse.Namespace) -> int:
         timeout_graceful_shutdown=10,
         limit_concurrency=1000,
     )
-    server = uvicorn.Server(config)
+    server = server_class(config)
     print(
         f"relight API on http://{args.host}:{args.port} "
         f"(data {settings.data}, {settings.database_url.split(':', 1)[0]}, "
