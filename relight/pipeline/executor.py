@@ -11,6 +11,7 @@ returns it without running (a retried or resumed task costs nothing).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextvars
 import importlib
 import json
 import logging
@@ -69,6 +70,14 @@ class StageTask:
     inputs: dict[str, str]
     libraries: dict[str, str] = field(default_factory=dict)
     plugins: tuple[str, ...] = DEFAULT_PLUGINS
+    labels: dict[str, str] = field(default_factory=dict)
+    """Who the task runs for (``job_id``, ``tenant``): log context only, not in the key."""
+
+
+task_labels: contextvars.ContextVar[dict[str, str] | None] = contextvars.ContextVar(
+    "relight_task_labels", default=None
+)
+"""While a task runs: its stage and labels, for the log lines it writes."""
 
 
 @dataclass(frozen=True)
@@ -81,6 +90,14 @@ class TaskResult:
 
 def execute_task(task: StageTask, progress: ProgressFn | None = None) -> TaskResult:
     """Run one stage body and commit its outputs (trees first, run record last)."""
+    token = task_labels.set({"stage": task.stage, **task.labels})
+    try:
+        return _execute(task, progress)
+    finally:
+        task_labels.reset(token)
+
+
+def _execute(task: StageTask, progress: ProgressFn | None) -> TaskResult:
     load_plugins(task.plugins)
     spec = registered_stages()[task.stage]
     store = ArtifactStore(task.store_root)
@@ -177,17 +194,24 @@ class InlineExecutor:
 
 
 def make_executor(
-    name: str, progress: ProgressFn | None = None, workers: int = 1, max_crashes: int = 3
+    name: str,
+    progress: ProgressFn | None = None,
+    workers: int = 1,
+    max_crashes: int = 3,
+    worker_init: Callable[[], None] | None = None,
 ) -> Executor:
     """``inline``, ``local`` (the crash-proof :class:`~relight.pipeline.worker_pool.WorkerPool`
     of ``workers`` processes; a stage that kills its worker ``max_crashes`` times fails) or
-    ``dask://host:port`` (``dask-local``: an in-process cluster)."""
+    ``dask://host:port`` (``dask-local``: an in-process cluster). ``worker_init``, a
+    module-level function, sets up each local worker process (its logging)."""
     if name == "inline":
         return InlineExecutor(progress)
     if name == "local":
         from relight.pipeline.worker_pool import WorkerPool
 
-        return WorkerPool(workers=workers, max_crashes=max_crashes, progress=progress)
+        return WorkerPool(
+            workers=workers, max_crashes=max_crashes, progress=progress, worker_init=worker_init
+        )
     if name.startswith("dask://") or name == "dask-local":
         from relight.pipeline.dask_executor import DaskExecutor
 

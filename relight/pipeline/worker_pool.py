@@ -22,6 +22,7 @@ import pickle
 import signal
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,9 +54,11 @@ def _watch_parent(parent: int) -> None:
         time.sleep(0.5)
 
 
-def _worker_main(conn: Any, parent: int) -> None:
+def _worker_main(conn: Any, parent: int, init: Callable[[], None] | None = None) -> None:
     """A worker process: run tasks received on ``conn`` until it closes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if init is not None:
+        init()
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
     def progress(stage: str, fraction: float, message: str) -> None:
@@ -104,7 +107,9 @@ class _Worker:
         ctx = multiprocessing.get_context("spawn")
         parent_conn, child_conn = ctx.Pipe()
         process = ctx.Process(
-            target=_worker_main, args=(child_conn, os.getpid()), name=f"relight-stage-{self.index}"
+            target=_worker_main,
+            args=(child_conn, os.getpid(), self.pool.worker_init),
+            name=f"relight-stage-{self.index}",
         )
         process.daemon = True
         process.start()
@@ -216,8 +221,10 @@ class WorkerPool:
         workers: int = 2,
         max_crashes: int = 3,
         progress: ProgressFn | None = None,
+        worker_init: Callable[[], None] | None = None,
     ) -> None:
         self.max_crashes = max_crashes
+        self.worker_init = worker_init
         self._progress = progress
         self._queue: collections.deque[_Item] = collections.deque()
         self._cond = threading.Condition()

@@ -26,10 +26,12 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError
+from starlette.types import ASGIApp
 
 from relight.pipeline.checked_bundle import shutdown_checker
 from relight.pipeline.manifest import Render as Placement
 from relight.service import errors
+from relight.service.access import AccessLogMiddleware
 from relight.service.auth import KeyVerifier, store_key
 from relight.service.db import Database, migrate
 from relight.service.deps import ServiceState
@@ -137,4 +139,11 @@ def create_app(settings: Settings) -> FastAPI:
     app.include_router(options.router)
     app.add_middleware(LimitsMiddleware, limits=settings.limits)
     app.openapi = _openapi(app)  # type: ignore[method-assign]
+    build_stack = app.build_middleware_stack
+
+    def build_with_access_log() -> ASGIApp:
+        """Starlette's stack (its 500 handler outermost) inside the access log."""
+        return AccessLogMiddleware(build_stack())
+
+    app.build_middleware_stack = build_with_access_log  # type: ignore[method-assign]
     return app

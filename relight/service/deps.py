@@ -13,6 +13,7 @@ from fastapi.security import APIKeyHeader
 from relight.service.auth import KeyVerifier
 from relight.service.db import Database
 from relight.service.errors import ApiError
+from relight.service.logs import note_tenant
 from relight.service.settings import Settings
 
 
@@ -53,6 +54,7 @@ def get_tenant(state: StateDep, key: Annotated[str | None, Security(api_key_head
     tenant = state.verifier.tenant_of(key)
     if tenant is None:
         raise ApiError(401, "invalid or revoked API key", headers={"WWW-Authenticate": "ApiKey"})
+    note_tenant(tenant)
     return tenant
 
 

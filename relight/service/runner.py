@@ -14,6 +14,7 @@ per job, so every upstream stage (the Pixel Data Array, the shaft hierarchy) is 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import dataclasses
 import datetime as dt
 import json
 import logging
@@ -34,6 +35,7 @@ from relight.service import artifacts as artifacts_mod
 from relight.service import jobs as ops
 from relight.service.db import Database, Job, Render, utcnow
 from relight.service.janitor import Janitor
+from relight.service.logs import configure_worker_json, job_scope
 from relight.service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -57,6 +59,8 @@ class JobExecutor:
         self._lock = threading.Lock()
         self._inner: dict[cf.Future[TaskResult], cf.Future[TaskResult]] = {}
         self.cancelled = threading.Event()
+        self.labels: dict[str, str] = {}
+        """Added to every task's labels: the job (and render) and tenant, for worker logs."""
 
     def submit(self, task: StageTask, progress: ProgressFn | None = None) -> cf.Future[TaskResult]:
         proxy: cf.Future[TaskResult] = cf.Future()
@@ -64,6 +68,8 @@ class JobExecutor:
         if self.cancelled.is_set():
             proxy.set_exception(JobCancelled(f"stage {task.stage}: job cancelled"))
             return proxy
+        if self.labels:
+            task = dataclasses.replace(task, labels={**task.labels, **self.labels})
         inner = self.base.submit(task, progress=progress or self._progress)
         with self._lock:
             self._inner[proxy] = inner
@@ -116,7 +122,10 @@ def _internal_error(exc: Exception) -> dict[str, Any]:
 def make_stage_executor(settings: Settings) -> Executor:
     """The service's shared stage executor (``settings.executor``, see make_executor)."""
     return make_executor(
-        settings.executor, workers=settings.workers, max_crashes=settings.max_worker_crashes
+        settings.executor,
+        workers=settings.workers,
+        max_crashes=settings.max_worker_crashes,
+        worker_init=configure_worker_json,
     )
 
 
@@ -268,9 +277,16 @@ class Runner:
         return on_progress
 
     # ---- jobs --------------------------------------------------------------------------
+    def _tenant_of(self, model: type[Row], row_id: str) -> str | None:
+        with self.db.reader() as session:
+            row = session.get(model, row_id)
+            return None if row is None else row.tenant_id
+
     def _run_job(self, job_id: str, job_executor: JobExecutor) -> None:
         try:
-            with self._job_lock(job_id):
+            tenant = self._tenant_of(Job, job_id)
+            job_executor.labels = {"job_id": job_id, **({"tenant": tenant} if tenant else {})}
+            with self._job_lock(job_id), job_scope(job_id=job_id, tenant=tenant):
                 self._run_job_locked(job_id, job_executor)
         except Exception:
             log.exception("job %s: runner error", job_id)
@@ -298,6 +314,7 @@ class Runner:
         run_dir = folder / "run"
         error = None
         listing: list[dict[str, Any]] = []
+        log.info("job started")
         try:
             result, report = run_bundle(
                 folder / "bundle",
@@ -333,11 +350,17 @@ class Runner:
             elif self._stop.is_set():
                 return
             ops.finish_job(session, self.settings, job, state, error, list(job.stages), listing)
+        detail = f": {error['detail']}" if error else ""
+        log.log(logging.WARNING if state == "failed" else logging.INFO, f"job {state}{detail}")
 
     # ---- renders -----------------------------------------------------------------------
     def _run_render(self, render_id: str) -> None:
         try:
-            self._run_render_inner(render_id)
+            with self.db.reader() as session:
+                row = session.get(Render, render_id)
+                job_id, tenant = (row.job_id, row.tenant_id) if row else (None, None)
+            with job_scope(job_id=job_id, render_id=render_id, tenant=tenant):
+                self._run_render_inner(render_id)
         except Exception:
             log.exception("render %s: runner error", render_id)
         finally:
@@ -353,6 +376,7 @@ class Runner:
         run_dir = folder / "run"
         placement = folder / "renders" / render_id / "placement.json"
         executor = self._job_executor(render_id, Render)
+        executor.labels = {"job_id": job_id, "render_id": render_id}
         values: dict[str, Any] = {}
         with self._job_lock(job_id):
             start = time.perf_counter()
@@ -391,6 +415,7 @@ class Runner:
             if render is None or render.state != "running":
                 return
             ops.finish_render(session, render, session.get(Job, job_id), state, **values)
+        log.info(f"render {state}")
 
     # ---- heartbeats, stale runners, cancels from other instances, retention -----------
     def _heartbeat(self) -> None:

@@ -74,8 +74,9 @@ def serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from relight.service.app import create_app
+    from relight.service.logs import configure
 
-    logging.getLogger("service").setLevel(logging.INFO)
+    configure(json_lines=True)  # JSON lines on stderr: ours, uvicorn's, Python warnings
     app = create_app(settings)
     server_class = _graceful_server_class()
     config = uvicorn.Config(
@@ -83,19 +84,19 @@ def serve(args: argparse.Namespace) -> int:
         host=args.host,
         port=args.port,
         log_level="warning",
-        access_log=False,
+        log_config=None,  # uvicorn's loggers propagate to the JSON handler
+        access_log=False,  # relight.service.access writes the access log
         timeout_graceful_shutdown=10,
         limit_concurrency=1000,
     )
     server = server_class(config)
-    print(
+    log.info(
         f"relight API on http://{args.host}:{args.port} "
-        f"(data {settings.data}, {settings.database_url.split(':', 1)[0]}, "
-        f"executor {settings.executor})",
-        file=sys.stderr,
-        flush=True,
+        f"({settings.database_url.split(':', 1)[0]}, executor {settings.executor})",
+        extra={"data": str(settings.data)},
     )
     server.run()
+    log.info("stopped")
     return 0
 
 
