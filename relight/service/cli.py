@@ -24,11 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from relight.pipeline.bundle import BundleError, open_bundle
-from relight.pipeline.executor import load_plugins, make_executor, plugin_stages
+from relight.pipeline.executor import DEFAULT_PLUGINS, load_plugins, make_executor, plugin_stages
 from relight.pipeline.manifest import Manifest
 from relight.pipeline.params import ParamError, describe_params, parse_overrides, resolve_params
 from relight.pipeline.runner import RunResult, StageOutcome
 from relight.pipeline.workflow import plan_bundle, render_run, run_bundle
+from relight.service.logs import configure, configure_worker_plain
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILED = 1
@@ -66,12 +67,55 @@ class Progress:
         if bar is not None:
             bar.n = 1000
             bar.close()
-        line = f"{outcome.name:22s} {outcome.status:9s} {outcome.reason}"
+        if outcome.status == "failed":  # its own message, not the reason it ran
+            line = f"{outcome.name:22s} {outcome.status:9s} {outcome.error or outcome.reason}"
+        else:
+            line = f"{outcome.name:22s} {outcome.status:9s} {outcome.reason}"
         if outcome.status in ("ran", "cached"):
             line += f" ({outcome.seconds:.2f} s)"
-        if outcome.error:
-            line += f"\n{'':22s} error: {outcome.error}"
         print(line, file=self.stream, flush=True)
+
+
+def blocked_by(
+    report_stages: list[dict[str, Any]], plugins: tuple[str, ...]
+) -> dict[str, list[str]]:
+    """Each failed stage -> the stages that did not run because of it (directly or through
+    another stage that did not run), in the run's order."""
+    specs = plugin_stages(plugins)
+    producer = {artifact: spec.name for spec in specs.values() for artifact in spec.outputs}
+    status = {s["stage"]: s["status"] for s in report_stages}
+    causes: dict[str, set[str]] = {}
+    for row in report_stages:
+        name = row["stage"]
+        if row["status"] == "failed":
+            causes[name] = {name}
+        elif row["status"] == "not run" and name in specs:
+            ups = {producer.get(a) for a in specs[name].all_inputs.values()}
+            causes[name] = set().union(
+                *(causes.get(u, set()) for u in ups if u and status.get(u) in ("failed", "not run"))
+            )
+    return {
+        failed: [
+            s["stage"]
+            for s in report_stages
+            if s["status"] == "not run" and failed in causes.get(s["stage"], set())
+        ]
+        for failed in (s["stage"] for s in report_stages if s["status"] == "failed")
+    }
+
+
+def print_failures(report: dict[str, Any], plugins: tuple[str, ...], stream: Any) -> None:
+    """The last lines of a failed run: every failed stage's message and what it blocked."""
+    errors = {s["stage"]: s.get("error") or s.get("reason", "") for s in report["stages"]}
+    blocked = blocked_by(report["stages"], plugins)
+    if not blocked:
+        return
+    print(f"run failed: {len(blocked)} stage(s)", file=stream)
+    for stage, downstream in blocked.items():
+        message = str(errors[stage]).removeprefix(f"{stage}: ")
+        print(f"  {stage} failed: {message}", file=stream)
+        if downstream:
+            print(f"    blocked: {', '.join(downstream)}", file=stream)
 
 
 def _print_plan(result: RunResult) -> None:
@@ -111,7 +155,9 @@ def _summary(report: dict[str, Any], out: Path) -> None:
 
 def cmd_run(args: argparse.Namespace) -> int:
     progress = Progress()
-    executor = make_executor(args.executor, progress.stage_progress, workers=args.workers)
+    executor = make_executor(
+        args.executor, progress.stage_progress, args.workers, worker_init=configure_worker_plain
+    )
     try:
         result, report = run_bundle(
             args.bundle, args.out, executor, args.cache, _overrides(args), on_event=progress.event
@@ -119,6 +165,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     finally:
         executor.shutdown()
     _summary(report, args.out)
+    print_failures(report, DEFAULT_PLUGINS, sys.stderr)
     if result.ok:
         return 0
     return EXIT_INCOMPLETE if _only_missing(report) else EXIT_FAILED
@@ -126,12 +173,15 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_render(args: argparse.Namespace) -> int:
     progress = Progress()
-    executor = make_executor(args.executor, progress.stage_progress, workers=args.workers)
+    executor = make_executor(
+        args.executor, progress.stage_progress, args.workers, worker_init=configure_worker_plain
+    )
     try:
         result, entry = render_run(args.run_dir, args.placement, executor, on_event=progress.event)
     finally:
         executor.shutdown()
     print(json.dumps({k: v for k, v in entry.items() if k != "stages"}, indent=1))
+    print_failures({"stages": entry["stages"]}, DEFAULT_PLUGINS, sys.stderr)
     return 0 if result.ok else EXIT_FAILED
 
 
@@ -214,10 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    logging.basicConfig(
-        level=logging.DEBUG if args.verbose else logging.WARNING,
-        format="%(levelname)s %(name)s: %(message)s",
-    )
+    # plain lines on stderr; Python warnings as `WARNING py.warnings: Category: message`
+    configure(json_lines=False, level=logging.DEBUG if args.verbose else logging.WARNING)
     try:
         command: Callable[[argparse.Namespace], int] = args.func
         return command(args)
