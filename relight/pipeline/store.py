@@ -5,6 +5,9 @@ Layout under the store root::
     trees/ab/<digest>/...   immutable artifact trees (a directory of files)
     runs/<cache_key>.json   run records: the commit marker of one stage execution
     tmp/                    staging area; anything here is garbage after a crash
+    leases/<owner>-<id>.txt what a running job or render uses (one digest or key a line)
+    gc.lock                 flock: shared while a record is looked up or a tree re-used,
+                            exclusive while the collector (``store_gc.py``) sweeps
 
 An artifact tree's digest is the SHA-256 of a canonical listing of its files (relative path,
 size, SHA-256 of the bytes), so two stages that write identical bytes produce the same
@@ -15,11 +18,17 @@ Writes are crash-safe: a tree is assembled in ``tmp/``, fsynced, then renamed in
 in one ``rename`` (atomic on POSIX); a run record is written the same way, *last*. A run
 record is trusted only if every tree it names exists, so a process killed at any moment
 leaves at worst garbage in ``tmp/`` and trees that no record names.
+
+Collection (``relight/pipeline/store_gc.py``) needs to know what is in use: a record's
+file time is its last use (a cache hit touches it, under the shared lock), a tree's is its
+last commit (a second commit of the same bytes touches it), and a running job lists what
+it uses in its lease.
 """
 
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import json
 import os
@@ -102,7 +111,7 @@ class ArtifactStore:
 
     def __init__(self, root: Path | str) -> None:
         self.root = Path(root).resolve()
-        for sub in ("trees", "runs", "tmp", "index"):
+        for sub in ("trees", "runs", "tmp", "index", "leases"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
 
     # ---- trees -------------------------------------------------------------------------
@@ -125,9 +134,11 @@ class ArtifactStore:
         """Move a filled staging directory into the store; returns its digest."""
         listing = _listing(directory)
         digest = tree_digest(listing)
-        if self.has_tree(digest):
-            shutil.rmtree(directory, ignore_errors=True)
-            return digest
+        with self.shared_lock():  # re-used: touched, so the collector sees it as new
+            if self.has_tree(digest):
+                os.utime(self.tree_path(digest))
+                shutil.rmtree(directory, ignore_errors=True)
+                return digest
         for path in directory.rglob("*"):
             if path.is_file():
                 with open(path, "rb") as f:
@@ -144,6 +155,7 @@ class ArtifactStore:
             if not self.has_tree(digest):
                 raise
             shutil.rmtree(directory, ignore_errors=True)
+        os.utime(final)  # committed now (the staging folder may be hours old)
         _fsync_dir(final.parent)
         return digest
 
@@ -208,15 +220,20 @@ class ArtifactStore:
         os.replace(itmp, index)
 
     def read_record(self, key: str) -> RunRecord | None:
-        """A committed run record, or None when absent or its trees are gone."""
+        """A committed run record, or None when absent or its trees are gone. A hit
+        touches the record (its last use: the collector's LRU order, and no collection
+        while a run that just found it records it in its lease)."""
         path = self._record_path(key)
-        try:
-            data = json.loads(path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError):
-            return None
-        record = RunRecord(**data)
-        if not all(self.has_tree(d) for d in record.outputs.values()):
-            return None
+        with self.shared_lock():
+            try:
+                data = json.loads(path.read_text())
+            except (FileNotFoundError, json.JSONDecodeError):
+                return None
+            record = RunRecord(**data)
+            if not all(self.has_tree(d) for d in record.outputs.values()):
+                return None
+            with contextlib.suppress(FileNotFoundError):
+                os.utime(path)
         return record
 
     def latest_record(self, stage: str) -> RunRecord | None:
@@ -227,22 +244,59 @@ class ArtifactStore:
             return None
         return self.read_record(key)
 
+    # ---- locks and leases (for the collector) ---------------------------------------
+    @contextlib.contextmanager
+    def shared_lock(self) -> Iterator[None]:
+        """Held while a record is looked up or a tree re-used: the collector waits."""
+        fd = os.open(self.root / "gc.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH)
+            yield
+        finally:
+            os.close(fd)
+
+    @contextlib.contextmanager
+    def exclusive_lock(self) -> Iterator[bool]:
+        """The collector's lock; yields False (without waiting) when another holds it."""
+        fd = os.open(self.root / "gc.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                yield False
+                return
+            yield True
+        finally:
+            os.close(fd)
+
+    @contextlib.contextmanager
+    def lease(self) -> Iterator[Lease]:
+        """A lease for one run: what it adds is kept by the collector until the block ends
+        (or its process dies)."""
+        path = self.root / "leases" / f"{_owner()}-{uuid.uuid4().hex}.txt"
+        path.touch()
+        try:
+            yield Lease(path)
+        finally:
+            path.unlink(missing_ok=True)
+
+    def leased(self, foreign_age_s: float = 24 * 3600) -> set[str]:
+        """Every digest and key in the leases of live processes (another host's lease counts
+        until it is ``foreign_age_s`` old)."""
+        refs: set[str] = set()
+        for path in (self.root / "leases").iterdir():
+            if _stale(path, foreign_age_s):
+                continue
+            with contextlib.suppress(FileNotFoundError):
+                refs.update(filter(None, path.read_text().split()))
+        return refs
+
     def clean_tmp(self, foreign_age_s: float = 24 * 3600) -> int:
-        """Remove staging leftovers of this host's dead processes, and those of other hosts
-        (a shared store) older than ``foreign_age_s``."""
+        """Remove staging leftovers and leases of this host's dead processes, and those of
+        other hosts (a shared store) older than ``foreign_age_s``."""
         removed = 0
-        host = _host()
-        for path in (self.root / "tmp").iterdir():
-            owner_host, _, rest = path.name.partition("~")
-            pid_text = rest.split("-", 1)[0]
-            if owner_host != host or not pid_text.isdigit():
-                try:
-                    age = time.time() - path.stat().st_mtime
-                except FileNotFoundError:
-                    continue
-                if age < foreign_age_s:
-                    continue
-            elif _pid_alive(int(pid_text)):
+        for path in [*(self.root / "tmp").iterdir(), *(self.root / "leases").iterdir()]:
+            if not _stale(path, foreign_age_s):
                 continue
             if path.is_dir():
                 shutil.rmtree(path, ignore_errors=True)
@@ -250,6 +304,34 @@ class ArtifactStore:
                 path.unlink(missing_ok=True)
             removed += 1
         return removed
+
+
+class Lease:
+    """What one run uses (tree digests, record keys), appended to its lease file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._refs: set[str] = set()
+
+    def add(self, *refs: str | None) -> None:
+        new = sorted({r for r in refs if r} - self._refs)
+        if new:
+            with open(self.path, "a") as f:
+                f.write("".join(f"{r}\n" for r in new))
+            self._refs.update(new)
+
+
+def _stale(path: Path, foreign_age_s: float) -> bool:
+    """Whether a ``host~pid-...`` file's owner is gone: a dead process of this host, or a
+    file of another host (or unnamed) older than ``foreign_age_s``."""
+    owner_host, _, rest = path.name.partition("~")
+    pid_text = rest.split("-", 1)[0]
+    if owner_host != _host() or not pid_text.isdigit():
+        try:
+            return time.time() - path.stat().st_mtime >= foreign_age_s
+        except FileNotFoundError:
+            return False
+    return not _pid_alive(int(pid_text))
 
 
 def _host() -> str:

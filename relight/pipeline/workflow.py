@@ -27,7 +27,7 @@ from relight.pipeline.params import resolve_params
 from relight.pipeline.runner import DagRunner, RunResult, StageOutcome
 from relight.pipeline.sources import put_sources, render_sources
 from relight.pipeline.stage import SceneFacts
-from relight.pipeline.store import ArtifactStore
+from relight.pipeline.store import ArtifactStore, Lease
 
 RUN_META = Path(".relight") / "run.json"
 REPORT_FORMAT = "relight-report/1"
@@ -169,11 +169,26 @@ def run_bundle(
     checker process, and its own process must not load the native readers)."""
     store = ArtifactStore(store_root or default_store_root())
     store.clean_tmp()
-    with open_bundle(bundle_path, plugins=plugins, deep=deep) as bundle:
-        prepared = prepare(store, bundle, overrides, plugins=plugins, on_event=on_event)
-    result = prepared.runner.run(prepared.sources, prepared.facts, executor)
-    report = write_run(out_dir, store, prepared, result, Path(bundle_path).name, plugins)
+    with store.lease() as lease:  # until run.json names them, the lease keeps what it uses
+        with open_bundle(bundle_path, plugins=plugins, deep=deep) as bundle:
+            prepared = prepare(store, bundle, overrides, plugins, _leased(lease, on_event))
+        lease.add(*prepared.sources.values())
+        result = prepared.runner.run(prepared.sources, prepared.facts, executor)
+        report = write_run(out_dir, store, prepared, result, Path(bundle_path).name, plugins)
     return result, report
+
+
+def _leased(
+    lease: Lease, on_event: Callable[[StageOutcome], None] | None
+) -> Callable[[StageOutcome], None]:
+    """``on_event`` that first adds each stage's key and outputs to the run's lease."""
+
+    def event(outcome: StageOutcome) -> None:
+        lease.add(outcome.key, *outcome.outputs.values())
+        if on_event is not None:
+            on_event(outcome)
+
+    return event
 
 
 def plan_bundle(
@@ -246,8 +261,23 @@ def render_run(
     manifest = dict(meta["manifest"])
     manifest["render"] = render.model_dump(mode="json")
     facts = SceneFacts(frozenset(sources), manifest)
-    runner = DagRunner(store, specs, resolved, plugins=plugins, on_event=on_event)
-    result = runner.run(sources, facts, executor)
+    with store.lease() as lease:
+        lease.add(*sources.values())
+        runner = DagRunner(
+            store, specs, resolved, plugins=plugins, on_event=_leased(lease, on_event)
+        )
+        result = runner.run(sources, facts, executor)
+        return _record_render(store, run_dir, placement, result, plugins)
+
+
+def _record_render(
+    store: ArtifactStore,
+    run_dir: Path,
+    placement: Path,
+    result: RunResult,
+    plugins: tuple[str, ...],
+) -> tuple[RunResult, dict[str, Any]]:
+    """Export a render's files and append its entry to the run's report.json."""
     report_path = run_dir / "report.json"
     report = json.loads(report_path.read_text()) if report_path.is_file() else {"renders": []}
     index = len(report.get("renders", []))

@@ -4,20 +4,28 @@
   after it finished (its status keeps saying so: ``retention.files_deleted``);
 - a deleted job's row and files go once no runner holds it;
 - an upload not committed within ``upload_expiry_hours`` is dropped;
-- job folders without a row (a crash between unpacking and committing) are removed.
-
-The content-addressed artifact store is shared by every job and is not collected here.
+- job folders without a row (a crash between unpacking and committing) are removed;
+- the content-addressed artifact store is collected (``relight/pipeline/store_gc.py``): a
+  tree or cache entry that no job's or render's run directory (its sources, artifacts and
+  stage keys) and no running job's lease references is removed, and the stage cache is
+  kept under ``store_cap_bytes`` by evicting its least recently used entries; nothing used
+  within ``store_grace_seconds`` is touched.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from pathlib import Path
 
 from sqlalchemy import delete, select
 
+from relight.pipeline.store import ArtifactStore
+from relight.pipeline.store_gc import Collected, collect
+from relight.pipeline.workflow import RUN_META
 from relight.service import jobs as ops
 from relight.service.db import Database, Job, Render, Upload, utcnow
 from relight.service.settings import Settings
@@ -83,6 +91,42 @@ class Janitor:
                         shutil.rmtree(path, ignore_errors=True)
                     else:
                         path.unlink(missing_ok=True)
+        collected = self.collect_store()
+        counts["store_trees"] = collected.trees_removed
+        counts["store_records"] = collected.records_removed
         if any(counts.values()):
-            log.info("janitor: %s", counts)
+            log.info("janitor: %s", counts, extra={"store_bytes_kept": collected.bytes_kept})
         return counts
+
+    def collect_store(self) -> Collected:
+        """Collect the artifact store, keeping what every job folder on disk references."""
+        store = ArtifactStore(self.settings.store_root)
+        return collect(
+            store,
+            run_references(self.settings.data / "jobs"),
+            self.settings.store_cap_bytes,
+            self.settings.store_grace_seconds,
+        )
+
+
+def run_references(jobs_root: Path) -> Iterator[str]:
+    """The store digests and record keys that the run directories under ``jobs_root``
+    reference: sources and artifacts (``.relight/run.json``), and the cache key of every
+    stage of the run and of its renders (``report.json``)."""
+    if not jobs_root.is_dir():
+        return
+    for run_dir in jobs_root.glob("*/run"):
+        try:
+            meta = json.loads((run_dir / RUN_META).read_text())
+            yield from meta.get("sources", {}).values()
+            yield from meta.get("artifacts", {}).values()
+        except (FileNotFoundError, json.JSONDecodeError, AttributeError):
+            pass
+        try:
+            report = json.loads((run_dir / "report.json").read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            continue
+        stages = list(report.get("stages", []))
+        for render in report.get("renders", []):
+            stages += render.get("stages", [])
+        yield from (s["key"] for s in stages if isinstance(s, dict) and s.get("key"))

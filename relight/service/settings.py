@@ -15,6 +15,8 @@ Environment variables (all optional)::
     RELIGHT_BOOTSTRAP_KEYS    "tenant=key,tenant2=key2": API keys created at start-up
     RELIGHT_INSTANCE          this instance's name (default: the host name)
     RELIGHT_WEBHOOK_ALLOW_PRIVATE  1 to allow webhooks to loopback/private addresses
+    RELIGHT_STORE_CAP_BYTES   artifact store size cap for the stage cache (default 50 GiB)
+    RELIGHT_STORE_GRACE_SECONDS  nothing used this recently is collected (default 3600)
     RELIGHT_LIMIT_<NAME>      any field of Limits, e.g. RELIGHT_LIMIT_MAX_IMAGE_PIXELS=1000000
 """
 
@@ -75,6 +77,12 @@ class Settings(BaseModel):
     heartbeat_seconds: float = Field(2.0, gt=0)
     stale_seconds: float = Field(30.0, gt=0, description="a silent instance's jobs are taken")
     janitor_seconds: float = Field(60.0, gt=0)
+    store_cap_bytes: int = Field(
+        50 << 30, ge=0, description="artifact store size above which cache entries are evicted"
+    )
+    store_grace_seconds: float = Field(
+        3600.0, ge=0, description="trees and cache entries used this recently are never collected"
+    )
     webhook_allow_private: bool = False
     webhook_timeout_seconds: float = 5.0
     webhook_backoff_seconds: float = Field(2.0, gt=0, description="first retry delay")
@@ -126,6 +134,8 @@ def settings_from(
         "RELIGHT_POLL_SECONDS": "poll_seconds",
         "RELIGHT_HEARTBEAT_SECONDS": "heartbeat_seconds",
         "RELIGHT_JANITOR_SECONDS": "janitor_seconds",
+        "RELIGHT_STORE_CAP_BYTES": "store_cap_bytes",
+        "RELIGHT_STORE_GRACE_SECONDS": "store_grace_seconds",
         "RELIGHT_WEBHOOK_BACKOFF_SECONDS": "webhook_backoff_seconds",
         "RELIGHT_WEBHOOK_MAX_ATTEMPTS": "webhook_max_attempts",
     }
