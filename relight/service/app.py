@@ -28,7 +28,7 @@ from fastapi.routing import APIRoute
 from sqlalchemy.exc import IntegrityError
 from starlette.types import ASGIApp
 
-from relight.pipeline.checked_bundle import shutdown_checker
+from relight.pipeline.checked_bundle import shutdown_checker, start_checker
 from relight.pipeline.manifest import Render as Placement
 from relight.service import errors
 from relight.service.access import AccessLogMiddleware
@@ -65,6 +65,7 @@ def start_service(settings: Settings) -> ServiceState:
             except IntegrityError:
                 if attempt == 2:
                     raise
+    start_checker(settings.plugins)  # ready before /healthz answers: no cold first upload
     state = ServiceState(settings=settings, db=db, verifier=KeyVerifier(db))
     state.deliverer = Deliverer(settings, db)
     state.deliverer.start()
