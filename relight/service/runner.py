@@ -35,7 +35,7 @@ from relight.service import artifacts as artifacts_mod
 from relight.service import jobs as ops
 from relight.service.db import Database, Job, Render, utcnow
 from relight.service.janitor import Janitor
-from relight.service.logs import configure_worker_json, job_scope
+from relight.service.logs import configure_worker_json, job_context, job_scope
 from relight.service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -376,7 +376,7 @@ class Runner:
         run_dir = folder / "run"
         placement = folder / "renders" / render_id / "placement.json"
         executor = self._job_executor(render_id, Render)
-        executor.labels = {"job_id": job_id, "render_id": render_id}
+        executor.labels = dict(job_context.get() or {})  # job, render, tenant
         values: dict[str, Any] = {}
         with self._job_lock(job_id):
             start = time.perf_counter()
