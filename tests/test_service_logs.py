@@ -48,7 +48,8 @@ def _access(server: Server, request_id: str) -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
-    live = Server(tmp_path_factory.mktemp("logs") / "data").start()
+    data = tmp_path_factory.mktemp("logs") / "data"
+    live = Server(data, env={"RELIGHT_JANITOR_SECONDS": "1"}).start()  # collects each second
     yield live
     live.stop()
 
@@ -116,6 +117,7 @@ def test_job_lines_and_worker_warnings_carry_the_job(server: Server) -> None:
     line = _access(server, "del-1")
     assert line["method"] == "DELETE" and line["tenant"] == "alice"
     assert line["path"] == f"/v1/jobs/{job_id}"
+    assert line["job_id"] == job_id and line["status"] == 204  # the delete, logged
 
 
 def test_every_output_line_is_json(server: Server) -> None:

@@ -8,7 +8,8 @@ error middleware).
 
 One access line per request, logger ``relight.access``: ``method``, ``path`` (never the
 query string, which could hold a secret), ``status``, ``duration_ms``, ``tenant`` when the
-key was valid, ``request_id``. A 4xx is a rejection, logged at WARNING with its ``reason``
+key was valid, ``request_id``, and ``job_id`` for a job's paths (so a job's delete is in
+its log). A 4xx is a rejection, logged at WARNING with its ``reason``
 (the ``detail`` of the error body); a 5xx is logged at ERROR.
 """
 
@@ -29,6 +30,7 @@ log = logging.getLogger("relight.access")
 
 REQUEST_ID_HEADER = "x-request-id"
 _VALID_ID = re.compile(r"^[A-Za-z0-9._:\-]{1,128}$")
+_JOB_PATH = re.compile(r"^/v1/jobs/([0-9a-fA-F-]{36})(/|$)")
 _REASON_BYTES = 8192
 """How much of an error body is read to find its ``detail``."""
 
@@ -104,6 +106,8 @@ class AccessLogMiddleware:
             "request_id": record["request_id"],
             "tenant": record.get("tenant"),
         }
+        if job := _JOB_PATH.match(fields["path"] or ""):
+            fields["job_id"] = job.group(1).lower()  # a job's requests, its delete included
         if not given and any(k == b"x-request-id" for k, _ in scope.get("headers", ())):
             fields["request_id_replaced"] = True  # the client's id was unsafe or too long
         level = logging.INFO

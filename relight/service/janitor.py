@@ -55,6 +55,7 @@ class Janitor:
             ).scalars()
             for job in expired:
                 ops.remove_job_files(self.settings, job.id)
+                log.info("job files removed: retention over", extra=_who(job))
                 job.files_deleted = True
                 job.artifacts = []
                 ops.touch(job)
@@ -64,6 +65,7 @@ class Janitor:
                 if job.state == "running" or self.is_active(job.id):
                     continue
                 ops.remove_job_files(self.settings, job.id)
+                log.info("job removed: deleted by its tenant", extra=_who(job))
                 session.execute(delete(Render).where(Render.job_id == job.id))
                 session.delete(job)
                 counts["deleted"] += 1
@@ -107,6 +109,10 @@ class Janitor:
             self.settings.store_cap_bytes,
             self.settings.store_grace_seconds,
         )
+
+
+def _who(job: Job) -> dict[str, str]:
+    return {"job_id": job.id, "tenant": job.tenant_id}
 
 
 def run_references(jobs_root: Path) -> Iterator[str]:
