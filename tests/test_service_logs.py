@@ -123,3 +123,29 @@ def test_job_lines_and_worker_warnings_carry_the_job(server: Server) -> None:
 def test_every_output_line_is_json(server: Server) -> None:
     assert len(_lines(server)) > 5
     assert Path(server.log_path).read_text().count("Traceback") == 0
+
+
+def test_an_unexpected_error_still_returns_and_logs_its_request_id(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """The 500 comes from Starlette's outermost error middleware: the access layer wraps it."""
+    from fastapi.testclient import TestClient
+
+    from relight.service.app import create_app
+    from relight.service.settings import Settings
+
+    app = create_app(Settings(data=tmp_path / "data", plugins=("tests.toy_stages",)))
+
+    def boom() -> None:
+        raise RuntimeError("a bug")
+
+    app.add_api_route("/boom", boom, tags=["test"])
+    with caplog.at_level("INFO", logger="relight.access"):
+        response = TestClient(app, raise_server_exceptions=False).get(
+            "/boom", headers={"X-Request-ID": "five-hundred"}
+        )
+    assert response.status_code == 500
+    assert response.headers["X-Request-ID"] == "five-hundred"
+    line = next(r for r in caplog.records if r.name == "relight.access")
+    assert line.levelname == "ERROR" and line.status == 500
+    assert line.request_id == "five-hundred"
