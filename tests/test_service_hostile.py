@@ -9,6 +9,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import re
 import stat
 import struct
 import tarfile
@@ -452,7 +453,7 @@ def test_after_the_hostile_inputs_nothing_was_created_or_left_behind(hostile_ser
     incoming = server.data / "incoming"
     assert [p.name for p in incoming.iterdir()] == []
     assert "Traceback" not in server.log_text(), server.log_text()
-    assert "500" not in server.log_text()
+    assert not re.search(r'"status": 5\d\d|Exception in ASGI', server.log_text())  # no 5xx
 
 
 @pytest.mark.parametrize(
