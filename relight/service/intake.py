@@ -11,7 +11,8 @@ Order (cheapest first, nothing decoded before its size is known):
 4. image sizes from headers (:mod:`relight.service.imagehdr`), mesh sizes, and mesh references
    that leave the bundle (OBJ ``mtllib``, MTL maps, glTF ``uri``);
 5. the stages' own file checks (``open_bundle(deep=True)``), which decode every photograph
-   in full (a damaged file is refused here, naming its bundle path, not when a stage reads it);
+   in full (a damaged file is refused here, naming its bundle path, not when a stage reads it),
+   in a checker process (``pipeline/checked_bundle.py``: no native library in the API process);
 6. the render section's ``place.on`` pixels against its view's image size.
 """
 
@@ -30,6 +31,7 @@ from pathlib import Path, PurePosixPath
 from urllib.parse import unquote
 
 from relight.pipeline.bundle import BundleError, BundleLimits, Problem, open_bundle
+from relight.pipeline.checked_bundle import open_checked_bundle
 from relight.pipeline.manifest import Manifest, PixelPoint
 from relight.pipeline.manifest import Render as Placement
 from relight.service.imagehdr import ImageHeaderError, image_sizes
@@ -306,7 +308,7 @@ def _deep_checks(root: Path, limits: BundleLimits, plugins: tuple[str, ...]) -> 
     """The stages' own file checks (which decode every photograph) and the render section's
     ``place.on`` pixels; BundleError naming bundle paths only."""
     try:
-        checked = open_bundle(root, limits=limits, deep=True, plugins=plugins)
+        checked = open_checked_bundle(root, limits=limits, plugins=plugins)
     except BundleError as exc:
         raise BundleError(_relative_messages(exc.problems, root)) from None
     if checked.manifest.render is not None:
