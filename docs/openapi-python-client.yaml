@@ -16,4 +16,6 @@ content_type_overrides:
   model/mtl: application/octet-stream
   model/gltf-binary: application/octet-stream
   model/stl: application/octet-stream
+  model/vnd.usda: application/octet-stream
+  text/x-python: application/octet-stream
   multipart/byteranges: application/octet-stream

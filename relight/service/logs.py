@@ -108,12 +108,25 @@ def _show_warning(
     logging.getLogger("py.warnings").warning("%s: %s", category.__name__, message)
 
 
+class _CurrentStderr(logging.StreamHandler):
+    """A handler writing to whatever ``sys.stderr`` is when a record comes (a caller, a test's
+    capture, may replace and close the one there was when logging was configured)."""
+
+    @property
+    def stream(self) -> TextIO:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value: TextIO) -> None:
+        pass
+
+
 def configure(
     json_lines: bool = True, level: int = logging.INFO, stream: TextIO | None = None
 ) -> None:
     """Route every logger and Python warning to ``stream`` (default stderr), as JSON lines
     or as plain ``LEVEL logger: message`` lines."""
-    handler = logging.StreamHandler(stream or sys.stderr)
+    handler = logging.StreamHandler(stream) if stream is not None else _CurrentStderr()
     handler.addFilter(ContextFilter())
     if json_lines:
         handler.setFormatter(JsonFormatter())
