@@ -173,12 +173,15 @@ def test_upload_annotate_watch_and_drag_an_object(browser, real_server, tmp_path
         # the goniometric plot holds every measured direction; the light is marked on the photo
         svg = tab.page.locator("#results-polar svg")
         assert int(svg.get_attribute("data-samples")) == len(fitted["samples"])
+        tab.page.wait_for_selector("#results-light[data-light-pixel]", timeout=30_000)
+        tab.page.wait_for_selector("#annotations li[data-kind=line]:has-text('residual')")
         light_pixel = json.loads(tab.page.get_attribute("#results-light", "data-light-pixel"))
         assert np.allclose(light_pixel, project(fitted["position"]), atol=1e-6)
         residuals = fitted["fit"]["residuals_m"]["lines"]
         first_line = tab.page.locator("#annotations li[data-kind=line]").first.inner_text()
         assert f"residual {abs(residuals[0]) * 1000:.1f} mm" in first_line.replace("-", "")
-        assert "relative error" in tab.page.inner_text("#results-check")
+        # the results fill in one after another: wait for the re-render check's line
+        tab.page.wait_for_selector("#results-check:has-text('relative error')", timeout=30_000)
         tab.page.wait_for_selector("#results-rerender:not([hidden])")
         assert tab.page.evaluate("document.getElementById('results-rerender').naturalWidth") == 320
         shot(tab, "e2e-2-results")
